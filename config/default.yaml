@@ -1,0 +1,1 @@
+../utm_predict/default.yaml

@@ -1,0 +1,79 @@
+# utm_predict configuration. Every key is listed with its default.
+# Override any key on the command line: --set separation.horizontal_m=300
+
+# Local ENU frame of the daemon: the airfield reference point.
+# Default: KBTP (Butler County, PA) runway 08 threshold, the shipped model's airfield.
+reference:
+  lat: 40.774548          # degrees north
+  lon: -79.959237         # degrees east
+  elevation_m: 380.4      # field elevation above mean sea level (1,248 ft)
+
+# MAVLink input for `run`: any pymavlink connection string
+# (udpin:HOST:PORT, udpout:..., tcp:HOST:PORT, /dev/ttyUSB0,57600, file.tlog).
+connect: "udpin:0.0.0.0:14550"
+
+# Where alerts go: a JSON-lines file path (appended, flushed per event), or "-" for stdout.
+alerts: "alerts.jsonl"
+
+# Trajectory predictor: cv (constant velocity), gmr (plain Gaussian mixture regression)
+# or gmrnet (the TrajAirNet-guided mixture model).
+predictor: cv
+# Checkpoint file for gmr/gmrnet; null takes the model shipped with the package.
+checkpoint: null
+# Samples per aircraft drawn from a stochastic predictor (cv always uses one).
+samples: 5
+# Seed of the predictor's sampling, so a replay is repeatable to the byte.
+seed: 0
+
+# Seconds of message time between prediction cycles.
+cycle_s: 1.0
+# How far ahead conflicts are searched, seconds (at most 120, the prediction horizon).
+lookahead_s: 120
+
+# Loss of separation: horizontal AND vertical distance both under these at one instant.
+# Defaults: ASTM F3442 small-UAS well clear, 2000 ft / 250 ft.
+separation:
+  horizontal_m: 609.6
+  vertical_m: 76.2
+
+# Alert levels, checked from the last (most severe) to the first. A pair gets the most
+# severe level whose conflict probability and time to loss of separation it meets.
+alert_levels:
+  - name: caution
+    min_probability: 0.2
+    max_time_to_los_s: 120
+  - name: warning
+    min_probability: 0.5
+    max_time_to_los_s: 60
+
+# An alert clears only after it has stayed below the first level's probability times
+# clear_probability_factor (or predicted no loss at all) for clear_after_s seconds.
+hysteresis:
+  clear_probability_factor: 0.5
+  clear_after_s: 5.0
+
+# Aircraft on the ground (slower than max_speed_ms and below max_height_m above the
+# reference elevation) are tracked, but two of them are never a conflict.
+ground:
+  max_speed_ms: 15.0
+  max_height_m: 60.0
+
+tracking:
+  # Seconds without a report after which a track is dropped.
+  drop_after_s: 30.0
+  # Reports implying a faster move than this from the track are rejected as impossible.
+  gate_speed_ms: 200.0
+  # Kalman filter noise (constant-velocity model), tuned on TrajAir tracks.
+  measurement_noise_horizontal_m: 15.0
+  measurement_noise_vertical_m: 10.0
+  process_noise_horizontal_ms2: 1.0
+  process_noise_vertical_ms2: 0.5
+
+# Fixed wind used when the link carries no WIND message: direction it blows from
+# (degrees true) and speed. Default calm.
+wind:
+  from_deg: 0.0
+  speed_ms: 0.0
+
+# Logging level: DEBUG, INFO, WARNING, ERROR.
+log_level: INFO

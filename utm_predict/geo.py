@@ -1,0 +1,123 @@
+"""Frames: WGS84 ⇄ local ENU (metres, daemon frame) ⇄ model runway frame (km).
+
+The daemon frame is East-North-Up at the configured reference point. Its "up"
+is altitude above the reference elevation (flat-earth vertical): altitude
+never depends on horizontal offset, which is how ADS-B and pilots treat it.
+
+The model frame is the TrajAir runway frame: km, origin at the KBTP runway 08
+threshold, x along the runway (true bearing ~71.90°), y 90° counter-clockwise
+from x, z the pressure altitude above mean sea level in km.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pymap3d
+
+# TrajAir runway frame (shared/data/trajair README): KBTP runway 08 and 26 thresholds.
+KBTP_RWY08 = (40.774548, -79.959237)
+KBTP_RWY26 = (40.778630, -79.942803)
+KBTP_FIELD_ELEVATION_M = 1248 * 0.3048
+
+
+@dataclass(frozen=True)
+class LocalFrame:
+    """ENU frame at a reference point; `elevation_m` is the reference altitude MSL."""
+
+    lat: float
+    lon: float
+    elevation_m: float
+
+    def to_enu(self, lat, lon, alt_msl_m) -> np.ndarray:
+        """WGS84 (deg, deg, m MSL) → (..., 3) ENU metres."""
+        lat = np.asarray(lat, dtype=float)
+        lon = np.asarray(lon, dtype=float)
+        east, north, _ = pymap3d.geodetic2enu(lat, lon, self.elevation_m, self.lat, self.lon, self.elevation_m)
+        up = np.asarray(alt_msl_m, dtype=float) - self.elevation_m
+        return np.stack(np.broadcast_arrays(east, north, up), axis=-1)
+
+    def to_wgs84(self, enu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(..., 3) ENU metres → (lat deg, lon deg, alt m MSL)."""
+        enu = np.asarray(enu, dtype=float)
+        lat, lon, _ = pymap3d.enu2geodetic(enu[..., 0], enu[..., 1], 0.0, self.lat, self.lon, self.elevation_m)
+        return np.asarray(lat), np.asarray(lon), enu[..., 2] + self.elevation_m
+
+
+@dataclass(frozen=True)
+class RunwayFrame:
+    """A runway-aligned horizontal frame in km with z = altitude MSL in km."""
+
+    lat: float
+    lon: float
+    bearing_deg: float
+
+    @classmethod
+    def from_thresholds(cls, start: tuple[float, float], end: tuple[float, float]) -> "RunwayFrame":
+        east, north, _ = pymap3d.geodetic2enu(end[0], end[1], 0.0, start[0], start[1], 0.0)
+        return cls(start[0], start[1], float(np.degrees(np.arctan2(east, north))))
+
+    def _axes(self) -> np.ndarray:
+        b = np.radians(self.bearing_deg)
+        # Rows: x and y unit vectors in (east, north) at the origin.
+        return np.array([[np.sin(b), np.cos(b)], [-np.cos(b), np.sin(b)]])
+
+    def from_wgs84(self, lat, lon, alt_msl_m) -> np.ndarray:
+        east, north, _ = pymap3d.geodetic2enu(np.asarray(lat, float), np.asarray(lon, float), 0.0, self.lat, self.lon, 0.0)
+        en = np.stack(np.broadcast_arrays(east, north), axis=-1)
+        xy = en @ self._axes().T / 1000.0
+        z = np.asarray(alt_msl_m, dtype=float) / 1000.0
+        return np.concatenate([xy, np.broadcast_to(z, xy.shape[:-1])[..., None]], axis=-1)
+
+    def to_wgs84(self, xyz_km) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        xyz_km = np.asarray(xyz_km, dtype=float)
+        en = (xyz_km[..., :2] * 1000.0) @ self._axes()
+        lat, lon, _ = pymap3d.enu2geodetic(en[..., 0], en[..., 1], 0.0, self.lat, self.lon, 0.0)
+        return np.asarray(lat), np.asarray(lon), xyz_km[..., 2] * 1000.0
+
+
+KBTP_RUNWAY_FRAME = RunwayFrame.from_thresholds(KBTP_RWY08, KBTP_RWY26)
+
+
+@dataclass(frozen=True)
+class FrameMap:
+    """Affine map between a daemon ENU frame and a model runway frame.
+
+    Both are local tangent planes a few km apart, so the exact geodetic mapping
+    is affine to well under a metre over the terminal area. It is fitted once
+    from the exact conversion, so the per-cycle transform of every aircraft and
+    sample is one matrix product instead of thousands of geodetic calls.
+    """
+
+    horizontal: np.ndarray  # (2, 2): model km xy = enu_m en @ horizontal.T + offset
+    offset_km: np.ndarray  # (2,)
+    elevation_m: float  # ENU up = altitude MSL − elevation
+    fit_error_m: float  # worst residual of the fit over the fitted area
+
+    @classmethod
+    def between(cls, local: LocalFrame, runway: RunwayFrame, radius_m: float = 20_000.0) -> "FrameMap":
+        grid = np.linspace(-radius_m, radius_m, 21)
+        en = np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2)
+        lat, lon, _ = local.to_wgs84(np.column_stack([en, np.zeros(len(en))]))
+        xy = runway.from_wgs84(lat, lon, 0.0)[:, :2]
+        design = np.column_stack([en, np.ones(len(en))])
+        coef, *_ = np.linalg.lstsq(design, xy, rcond=None)
+        error_m = float(np.abs(design @ coef - xy).max() * 1000.0)
+        return cls(coef[:2].T.copy(), coef[2].copy(), local.elevation_m, error_m)
+
+    def to_model(self, enu_m: np.ndarray) -> np.ndarray:
+        enu_m = np.asarray(enu_m, dtype=float)
+        xy = enu_m[..., :2] @ self.horizontal.T + self.offset_km
+        z = (enu_m[..., 2:3] + self.elevation_m) / 1000.0
+        return np.concatenate([xy, z], axis=-1)
+
+    def to_enu(self, model_km: np.ndarray) -> np.ndarray:
+        model_km = np.asarray(model_km, dtype=float)
+        en = (model_km[..., :2] - self.offset_km) @ np.linalg.inv(self.horizontal).T
+        up = model_km[..., 2:3] * 1000.0 - self.elevation_m
+        return np.concatenate([en, up], axis=-1)
+
+    def velocity_to_model(self, vel_enu_ms: np.ndarray) -> np.ndarray:
+        """Horizontal velocity (…, 2) m/s in ENU → (…, 2) m/s along the model axes."""
+        return np.asarray(vel_enu_ms, float)[..., :2] @ self.horizontal.T * 1000.0

@@ -1,0 +1,62 @@
+"""The predictor slot: a batch of aircraft pasts in, future samples out.
+
+Every predictor works in the model frame (km runway frame, z = pressure
+altitude in km; see `utm_predict.geo`). The daemon converts its ENU tracks at
+the edge; evaluation feeds TrajAir windows directly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+PAST_STEPS = 11  # 11 s of past at 1 Hz, the last one is "now"
+FUTURE_STEPS = 120  # t+1 … t+120 s at 1 Hz
+
+
+@dataclass(frozen=True)
+class PastBatch:
+    """The input of one prediction call.
+
+    positions: (A, 11, 3) km, model frame, 1 Hz, positions[:, -1] is now.
+    wind:      (A, 11, 2) m/s, head- and cross-wind along the model axes.
+    scene:     (A,) int, aircraft with the same value fly at the same time and
+               are each other's neighbours (graph attention in GMR-net).
+    """
+
+    positions: np.ndarray
+    wind: np.ndarray
+    scene: np.ndarray
+
+    def __post_init__(self) -> None:
+        a = self.positions.shape[0]
+        if self.positions.shape != (a, PAST_STEPS, 3):
+            raise ValueError(f"positions must be (A, {PAST_STEPS}, 3), got {self.positions.shape}")
+        if self.wind.shape != (a, PAST_STEPS, 2):
+            raise ValueError(f"wind must be (A, {PAST_STEPS}, 2), got {self.wind.shape}")
+        if self.scene.shape != (a,):
+            raise ValueError(f"scene must be (A,), got {self.scene.shape}")
+
+    def __len__(self) -> int:
+        return self.positions.shape[0]
+
+    @classmethod
+    def single_scene(cls, positions: np.ndarray, wind: np.ndarray | None = None) -> "PastBatch":
+        """All aircraft in one scene; calm wind unless given."""
+        positions = np.asarray(positions, dtype=float)
+        a = positions.shape[0]
+        if wind is None:
+            wind = np.zeros((a, PAST_STEPS, 2))
+        return cls(positions, np.asarray(wind, dtype=float), np.zeros(a, dtype=np.int64))
+
+
+@runtime_checkable
+class Predictor(Protocol):
+    """predict(batch, n_samples, rng) → (A, n_samples, 120, 3) km, model frame, t+1 … t+120 s."""
+
+    name: str
+    stochastic: bool  # False: every sample is the same, callers may ask for one
+
+    def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray: ...
