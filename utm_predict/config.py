@@ -113,18 +113,20 @@ def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] 
                 raise ConfigError(f"config file {path} must hold a mapping of keys")
             _merge(merged, user, "")
     for item in overrides:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
-        _set_dotted(merged, key.strip(), _parse_value(raw))
+        _set_dotted(merged, *parse_assignment(item))
     return from_mapping(merged)
 
 
-def _parse_value(raw: str) -> Any:
+def parse_assignment(item: str) -> tuple[str, Any]:
+    """'KEY=VALUE' → (key, value parsed as YAML, so numbers and null come out typed)."""
+    key, sep, raw = item.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"{item!r}: expected KEY=VALUE")
     try:
-        return yaml.safe_load(raw)
+        value = yaml.safe_load(raw)
     except yaml.YAMLError:
-        return raw
+        value = raw
+    return key.strip(), value
 
 
 def _merge(base: dict, update: dict, prefix: str) -> None:

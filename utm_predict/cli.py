@@ -1,0 +1,141 @@
+"""Command line: argument parsing only; the work is done by the modules it calls."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from utm_predict import config as config_module
+
+EXIT_USAGE = 2
+
+
+def _config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="YAML file laid over the packaged defaults")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key, e.g. --set separation.horizontal_m=300 (repeatable)")
+    p.add_argument("--alerts", metavar="PATH", help="alerts JSON-lines file, or - for stdout (config: alerts)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="utm-predict", description=
+                                     "Predict aircraft trajectories from MAVLink and alert before loss of separation.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="monitor a live MAVLink link")
+    p.add_argument("--connect", metavar="URL", help="pymavlink connection string (config: connect)")
+    _config_args(p)
+    p.add_argument("--metrics-port", type=int, metavar="PORT", help=argparse.SUPPRESS)
+
+    p = sub.add_parser("replay", help="run the daemon over a recorded .tlog on its message time")
+    p.add_argument("tlog", metavar="FILE.tlog")
+    _config_args(p)
+    p.add_argument("--realtime", action="store_true", help="pace the replay at the recorded rate")
+
+    p = sub.add_parser("feed", help="stream a .tlog to a MAVLink link at its recorded pace")
+    p.add_argument("tlog", metavar="FILE.tlog")
+    p.add_argument("--to", required=True, metavar="URL", help="e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--speed", type=float, default=1.0, help="pace multiplier (default 1: as recorded)")
+
+    p = sub.add_parser("convert-trajair", help="turn TrajAir scenes into an ADSB_VEHICLE .tlog")
+    p.add_argument("--data", required=True, metavar="DIR", help="TrajAir folder with 7days1 … 7days4")
+    p.add_argument("--subset", required=True)
+    p.add_argument("--split", default="test", choices=("train", "test"))
+    p.add_argument("--groups", metavar="S,S,…", help="file groups (leading integer of the file names) to take; default all")
+    p.add_argument("--frames", metavar="FIRST:LAST", help="frame range to take (inclusive)")
+    p.add_argument("--start-time", type=float, default=1767225600.0,
+                   help="Unix time of the first frame of each group (default 2026-01-01T00:00Z)")
+    p.add_argument("--out", required=True, metavar="FILE.tlog")
+
+    p = sub.add_parser("evaluate", help="ADE/FDE of predictors on TrajAir windows")
+    p.add_argument("--data", required=True, metavar="DIR")
+    p.add_argument("--subset", required=True)
+    p.add_argument("--split", default="test", choices=("train", "test"))
+    p.add_argument("--predictor", action="append", required=True, help="predictor name (repeatable)")
+    p.add_argument("--checkpoint", action="append", default=[],
+                   help="checkpoint per --predictor, in order (default: the shipped one)")
+    p.add_argument("--samples", type=int, default=5, help="best of N samples (default 5)")
+    p.add_argument("--stride", type=int, default=10, help="window stride in frames (default 10, the benchmark)")
+    p.add_argument("--json", metavar="FILE", help="write every figure as JSON")
+    p.add_argument("--plot", metavar="FILE.png", help="plot error against prediction horizon")
+    p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("train", help="fit a predictor on TrajAir train splits")
+    p.add_argument("--predictor", required=True, choices=("gmr", "gmrnet"))
+    p.add_argument("--data", required=True, metavar="DIR")
+    p.add_argument("--subsets", default="7days1,7days2,7days3,7days4")
+    p.add_argument("--out", required=True, metavar="PATH")
+    p.add_argument("--stride", type=int, default=None, help="training window stride (default: the predictor's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--option", dest="options", action="append", default=[], metavar="KEY=VALUE",
+                   help="a fit setting, e.g. --option components=30 (repeatable)")
+    return parser
+
+
+def _configure(args: argparse.Namespace) -> config_module.Config:
+    overrides = list(args.overrides)
+    if getattr(args, "alerts", None):
+        overrides.append(f"alerts={args.alerts}")
+    if getattr(args, "connect", None):
+        overrides.append(f"connect={args.connect}")
+    cfg = config_module.load(args.config, overrides)
+    logging.getLogger().setLevel(cfg.log_level)
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    args = build_parser().parse_args(argv)
+    try:
+        return _dispatch(args)
+    except config_module.ConfigError as exc:
+        print(f"utm-predict: config error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"utm-predict: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    if args.command in ("run", "replay"):
+        from utm_predict import daemon
+
+        cfg = _configure(args)
+        if args.command == "run":
+            return daemon.run_live(cfg, metrics_port=args.metrics_port)
+        return daemon.run_replay(cfg, args.tlog, realtime=args.realtime)
+    if args.command == "feed":
+        from utm_predict.mavlink import source
+
+        sent = source.feed(args.tlog, args.to, speed=args.speed)
+        print(f"sent {sent} messages to {args.to}")
+        return 0
+    if args.command == "convert-trajair":
+        from utm_predict.mavlink import trajair_tlog
+
+        groups = [int(g) for g in args.groups.split(",")] if args.groups else None
+        frames = tuple(int(f) for f in args.frames.split(":")) if args.frames else None
+        summary = trajair_tlog.convert(args.data, args.subset, args.split, args.out, groups=groups,
+                                       frames=frames, start_time=args.start_time)
+        print(summary)
+        return 0
+    if args.command == "evaluate":
+        from utm_predict import evaluation
+
+        evaluation.run(args.data, args.subset, args.split, args.predictor, args.checkpoint,
+                       samples=args.samples, stride=args.stride, json_path=args.json,
+                       plot_path=args.plot, seed=args.seed)
+        return 0
+    if args.command == "train":
+        from utm_predict import training
+
+        options = dict(config_module.parse_assignment(o) for o in args.options)
+        training.train(args.predictor, args.data, args.subsets.split(","), args.out,
+                       stride=args.stride, seed=args.seed, options=options)
+        return 0
+    raise AssertionError(args.command)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
