@@ -26,7 +26,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="monitor a live MAVLink link")
     p.add_argument("--connect", metavar="URL", help="pymavlink connection string (config: connect)")
     _config_args(p)
-    p.add_argument("--metrics-port", type=int, metavar="PORT", help=argparse.SUPPRESS)
 
     p = sub.add_parser("replay", help="run the daemon over a recorded .tlog on its message time")
     p.add_argument("tlog", metavar="FILE.tlog")
@@ -103,7 +102,7 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         cfg = _configure(args)
         if args.command == "run":
-            return daemon.run_live(cfg, metrics_port=args.metrics_port)
+            return daemon.run_live(cfg)
         return daemon.run_replay(cfg, args.tlog, realtime=args.realtime)
     if args.command == "feed":
         from utm_predict.mavlink import source

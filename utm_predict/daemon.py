@@ -1,0 +1,220 @@
+"""The loop that ties the stages together, on message time.
+
+Every stage runs on the time carried by the messages (the tlog timestamp when
+replaying, the receive time when live), so a replay is the live daemon fed
+from a file and is repeatable to the byte.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import sys
+import threading
+import time as wallclock
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from utm_predict import geo
+from utm_predict.alerts import AlertManager, JsonlSink, LogSink
+from utm_predict.config import Config
+from utm_predict.conflict import ConflictDetector
+from utm_predict.mavlink.decode import Decoder
+from utm_predict.mavlink.source import open_source
+from utm_predict.predict.base import PastBatch, Predictor
+from utm_predict.predict.registry import load_predictor
+from utm_predict.rejects import Rejects
+from utm_predict.tracking import TrackTable
+
+log = logging.getLogger("utm_predict.daemon")
+
+STATUS_INTERVAL_S = 10.0
+# A forward jump in message time longer than this skips the missed cycles
+# instead of running each one on stale tracks.
+MAX_CATCH_UP_CYCLES = 5
+
+
+@dataclass
+class CycleStats:
+    """Wall time of recent cycles (a measurement, not a clock the stages read)."""
+
+    durations_s: deque = field(default_factory=lambda: deque(maxlen=10_000))
+    count: int = 0
+
+    def add(self, seconds: float) -> None:
+        self.durations_s.append(seconds)
+        self.count += 1
+
+    def percentile_ms(self, q: float) -> float:
+        if not self.durations_s:
+            return float("nan")
+        return float(np.percentile(np.fromiter(self.durations_s, float), q) * 1000.0)
+
+
+def wind_along_model_axes(from_deg: float, speed_ms: float, frame_map: geo.FrameMap) -> np.ndarray:
+    """A wind blowing from `from_deg` (true) as the (x, y) components of its velocity along the model axes."""
+    toward = np.radians(from_deg + 180.0)
+    enu = np.array([speed_ms * np.sin(toward), speed_ms * np.cos(toward)])
+    # Normalise the affine map's scale away: only the rotation applies to a velocity.
+    vel = frame_map.velocity_to_model(enu)
+    norm = np.linalg.norm(vel)
+    return vel * (speed_ms / norm) if norm > 0 else vel
+
+
+class Daemon:
+    """Decode → track → predict → detect → alert, one message at a time."""
+
+    def __init__(self, cfg: Config, predictor: Predictor, sinks: list) -> None:
+        self.cfg = cfg
+        self.predictor = predictor
+        self.rejects = Rejects()
+        self.frame = geo.LocalFrame(cfg.reference.lat, cfg.reference.lon, cfg.reference.elevation_m)
+        self.frame_map = geo.FrameMap.between(self.frame, geo.KBTP_RUNWAY_FRAME)
+        self.decoder = Decoder(self.frame, self.rejects)
+        self.tracks = TrackTable(cfg.tracking, cfg.ground, self.rejects)
+        self.detector = ConflictDetector(cfg.separation, cfg.lookahead_s)
+        self.alerts = AlertManager(cfg.alert_levels, cfg.hysteresis, sinks)
+        self.wind = wind_along_model_axes(cfg.wind.from_deg, cfg.wind.speed_ms, self.frame_map)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.n_samples = cfg.samples if predictor.stochastic else 1
+        self.next_cycle: float | None = None
+        self.now: float | None = None
+        self.messages = Counter()
+        self.aircraft_seen: set[str] = set()
+        self.events = Counter()
+        self.cycle_stats = CycleStats()
+
+    def handle(self, time: float, msg) -> None:
+        """One message (or None, a heartbeat of the live clock) at message time `time`."""
+        self.advance(time)
+        if msg is None:
+            return
+        self.messages[msg.get_type()] += 1
+        obs = self.decoder.decode(msg, time)
+        if obs is not None and self.tracks.update(obs):
+            self.aircraft_seen.add(obs.aircraft_id)
+
+    def advance(self, time: float) -> None:
+        """Run every cycle due at or before `time`, before a message of `time` is applied."""
+        if self.now is not None and time < self.now:
+            return  # the source already rejected real jumps back; sub-second jitter just waits
+        self.now = time
+        cycle_s = self.cfg.cycle_s
+        if self.next_cycle is None:
+            self.next_cycle = math.ceil(time / cycle_s) * cycle_s
+        if time - self.next_cycle > MAX_CATCH_UP_CYCLES * cycle_s:
+            self.next_cycle = math.floor(time / cycle_s) * cycle_s
+        while time >= self.next_cycle:
+            self.cycle(self.next_cycle)
+            self.next_cycle += cycle_s
+
+    def cycle(self, now: float) -> list:
+        started = wallclock.perf_counter()
+        self.tracks.prune(now)
+        snapshot = self.tracks.snapshot(now)
+        conflicts = []
+        if len(snapshot.ids) >= 2:
+            past_km = self.frame_map.to_model(snapshot.positions)
+            wind = np.broadcast_to(self.wind, (len(snapshot.ids), past_km.shape[1], 2))
+            batch = PastBatch(past_km, np.ascontiguousarray(wind), np.zeros(len(snapshot.ids), dtype=np.int64))
+            samples_km = self.predictor.predict(batch, self.n_samples, self.rng)
+            samples_m = self.frame_map.to_enu(samples_km)
+            conflicts = self.detector.detect(snapshot.ids, snapshot.positions[:, -1], samples_m, snapshot.on_ground)
+        events = self.alerts.update(now, conflicts, {i: self.predictor.name for i in snapshot.ids})
+        for event in events:
+            self.events[event.event] += 1
+        self.cycle_stats.add(wallclock.perf_counter() - started)
+        return events
+
+    def finish(self) -> None:
+        """Run the cycle due at the last message time and flush the sinks."""
+        if self.now is not None:
+            self.advance(self.now)
+            self.alerts.close(self.now)
+
+    def status_line(self, messages_per_s: float) -> str:
+        return (f"aircraft {len(self.tracks.snapshot(self.now).ids) if self.now is not None else 0}, "
+                f"messages/s {messages_per_s:.1f}, rejects {self.rejects.total}, "
+                f"alerts raised {self.events['raised']}, cycle p50 {self.cycle_stats.percentile_ms(50):.1f} ms "
+                f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms")
+
+    def summary(self) -> str:
+        lines = [
+            f"messages read: {sum(self.messages.values())} "
+            f"({', '.join(f'{k} {v}' for k, v in self.messages.most_common())})",
+            f"rejected: {self.rejects.total}" + "".join(f"\n  {reason}: {n}" for reason, n in sorted(self.rejects.counts.items())),
+            f"aircraft tracked: {len(self.aircraft_seen)}",
+            f"cycles: {self.cycle_stats.count} (p50 {self.cycle_stats.percentile_ms(50):.1f} ms, "
+            f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms), predictor {self.predictor.name}",
+            f"alerts: raised {self.events['raised']}, updated {self.events['updated']}, cleared {self.events['cleared']}",
+        ]
+        return "\n".join(lines)
+
+
+def build(cfg: Config) -> Daemon:
+    predictor = load_predictor(cfg.predictor, cfg.checkpoint)
+    sinks = [JsonlSink(cfg.alerts), LogSink(logging.getLogger("utm_predict.alerts"))]
+    return Daemon(cfg, predictor, sinks)
+
+
+class _StopFlag:
+    """Set by SIGINT/SIGTERM; the loop checks it between messages."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.event.set())
+
+
+def run_replay(cfg: Config, tlog_path: str, realtime: bool = False) -> int:
+    daemon = build(cfg)
+    stop = _StopFlag()
+    stop.install()
+    source = open_source(tlog_path, daemon.rejects)
+    first_msg_time = first_wall = None
+    try:
+        for time, msg in source:
+            if stop.event.is_set():
+                break
+            if realtime:
+                if first_msg_time is None:
+                    first_msg_time, first_wall = time, wallclock.monotonic()
+                delay = (time - first_msg_time) - (wallclock.monotonic() - first_wall)
+                if delay > 0:
+                    stop.event.wait(delay)
+            daemon.handle(time, msg)
+    finally:
+        source.close()
+        daemon.finish()
+    print(f"replay of {tlog_path}\n{daemon.summary()}", file=sys.stderr if cfg.alerts == "-" else sys.stdout)
+    return 0
+
+
+def run_live(cfg: Config) -> int:
+    daemon = build(cfg)
+    stop = _StopFlag()
+    stop.install()
+    source = open_source(cfg.connect, daemon.rejects)
+    log.info("listening on %s with predictor %s", cfg.connect, daemon.predictor.name)
+    last_status = wallclock.monotonic()
+    messages_at_status = 0
+    try:
+        for time, msg in source:
+            if stop.event.is_set():
+                break
+            daemon.handle(time, msg)
+            elapsed = wallclock.monotonic() - last_status
+            if elapsed >= STATUS_INTERVAL_S:
+                total = sum(daemon.messages.values())
+                log.info("status: %s", daemon.status_line((total - messages_at_status) / elapsed))
+                last_status, messages_at_status = wallclock.monotonic(), total
+    finally:
+        source.close()
+        daemon.finish()
+    log.info("stopped\n%s", daemon.summary())
+    return 0
