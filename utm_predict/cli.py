@@ -98,9 +98,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
     if args.command in ("run", "replay"):
+        cfg = _configure(args)
         from utm_predict import daemon
 
-        cfg = _configure(args)
         if args.command == "run":
             return daemon.run_live(cfg)
         return daemon.run_replay(cfg, args.tlog, realtime=args.realtime)

@@ -15,6 +15,7 @@ import threading
 import time as wallclock
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -172,6 +173,8 @@ class _StopFlag:
 
 
 def run_replay(cfg: Config, tlog_path: str, realtime: bool = False) -> int:
+    if not Path(tlog_path).is_file():
+        raise FileNotFoundError(f"tlog not found: {tlog_path}")
     daemon = build(cfg)
     stop = _StopFlag()
     stop.install()
