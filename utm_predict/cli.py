@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--groups", metavar="S,S,…", help="file groups (leading integer of the file names) to take; default all")
     p.add_argument("--frames", metavar="FIRST:LAST", help="frame range to take (inclusive)")
     p.add_argument("--start-time", type=float, default=1767225600.0,
-                   help="Unix time of the first frame of each group (default 2026-01-01T00:00Z)")
+                   help="Unix time of frame 0 of the first day (default 2026-01-01T00:00Z)")
     p.add_argument("--out", required=True, metavar="FILE.tlog")
 
     p = sub.add_parser("evaluate", help="ADE/FDE of predictors on TrajAir windows")
@@ -73,12 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _configure(args: argparse.Namespace) -> config_module.Config:
-    overrides = list(args.overrides)
-    if getattr(args, "alerts", None):
-        overrides.append(f"alerts={args.alerts}")
-    if getattr(args, "connect", None):
-        overrides.append(f"connect={args.connect}")
-    cfg = config_module.load(args.config, overrides)
+    strings = {key: getattr(args, key) for key in ("alerts", "connect") if getattr(args, key, None)}
+    cfg = config_module.load(args.config, args.overrides, strings)
     logging.getLogger().setLevel(cfg.log_level)
     return cfg
 

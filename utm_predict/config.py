@@ -98,8 +98,13 @@ def default_mapping() -> dict[str, Any]:
     return yaml.safe_load(text)
 
 
-def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """Defaults, then the file at `path`, then `KEY=VALUE` overrides."""
+def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),
+         strings: dict[str, str] | None = None) -> Config:
+    """Defaults, then the file at `path`, then `KEY=VALUE` overrides, then `strings`.
+
+    `strings` sets top-level keys to values taken literally (a path or a
+    connection string from a dedicated option, where "-" must stay "-").
+    """
     merged = default_mapping()
     if path is not None:
         try:
@@ -114,6 +119,8 @@ def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] 
             _merge(merged, user, "")
     for item in overrides:
         _set_dotted(merged, *parse_assignment(item))
+    for key, value in (strings or {}).items():
+        _set_dotted(merged, key, value)
     return from_mapping(merged)
 
 

@@ -63,11 +63,16 @@ tracking:
   drop_after_s: 30.0
   # Reports implying a faster move than this from the track are rejected as impossible.
   gate_speed_ms: 200.0
-  # Kalman filter noise (constant-velocity model), tuned on TrajAir tracks.
-  measurement_noise_horizontal_m: 15.0
-  measurement_noise_vertical_m: 10.0
-  process_noise_horizontal_ms2: 1.0
-  process_noise_vertical_ms2: 0.5
+  # Kalman filter noise (constant-velocity model, 1 sigma), tuned on TrajAir tracks with
+  # benchmarks/tune_tracking.py: these maximise the likelihood of the 1 s innovations on the
+  # raw tracks (NIS 1.9 of 2 horizontally, 0.8 of 1 vertically), and the process noise is
+  # also the one that minimises the error with known noise added to smoothed tracks.
+  # A feed noisier than ADS-B from GPS (older encoders, 100 ft altitude steps) wants larger
+  # measurement noise; keep the process noise, which describes how the aircraft move.
+  measurement_noise_horizontal_m: 6.0
+  measurement_noise_vertical_m: 5.0
+  process_noise_horizontal_ms2: 3.0
+  process_noise_vertical_ms2: 0.75
 
 # Fixed wind used when the link carries no WIND message: direction it blows from
 # (degrees true) and speed. Default calm.

@@ -157,6 +157,8 @@ def load_windows(data_dir: str | Path, subset: str, split: str, stride: int = 10
 
 def concatenate(parts: list[Windows]) -> Windows:
     """Several window sets as one, with scene ids kept apart (e.g. to pool subsets)."""
+    if not parts:
+        raise ValueError("nothing to concatenate")
     offset = 0
     scenes = []
     for part in parts:
@@ -164,4 +166,4 @@ def concatenate(parts: list[Windows]) -> Windows:
         offset += int(part.scene.max()) + 1 if len(part) else 0
     fields = ("past", "future", "wind", "aircraft", "start_frame")
     joined = {f: np.concatenate([getattr(p, f) for p in parts]) for f in fields}
-    return Windows(scene=np.concatenate(scenes) if parts else np.zeros(0, dtype=np.int64), **joined)
+    return Windows(scene=np.concatenate(scenes), **joined)

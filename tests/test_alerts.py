@@ -1,0 +1,140 @@
+"""Alert lifecycle: one raise per episode, level changes, hysteresis, and the JSON-lines record."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import pytest
+
+from utm_predict import config
+from utm_predict.alerts import AlertManager, JsonlSink, LogSink
+from utm_predict.conflict import Conflict
+
+CFG = config.load()  # caution p ≥ 0.2 within 120 s, warning p ≥ 0.5 within 60 s; clear below 0.1 for 5 s
+T0 = 1_767_225_600.0
+PAIR = ("A1B2C3", "sys1")
+
+
+class ListSink:
+    def __init__(self) -> None:
+        self.events, self.closed = [], False
+
+    def emit(self, event) -> None:
+        self.events.append(event)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def _conflict(p: float, t_los: float = 40.0, pair=PAIR, current: bool = False) -> Conflict:
+    return Conflict(pair, p, 0.0 if current else t_los, 140.24, 12.46, current)
+
+
+def _manager(*sinks) -> AlertManager:
+    return AlertManager(CFG.alert_levels, CFG.hysteresis, list(sinks))
+
+
+def _run(manager: AlertManager, probabilities, predictor_of=None, t_los: float = 40.0):
+    """Feed one conflict per second (None: the pair is absent); (second, event, level) of each event."""
+    out = []
+    for k, p in enumerate(probabilities):
+        conflicts = [] if p is None else [_conflict(p, t_los)]
+        for e in manager.update(T0 + k, conflicts, predictor_of or {"A1B2C3": "gmrnet", "sys1": "gmrnet"}):
+            out.append((k, e.event, e.level))
+    return out
+
+
+def test_raise_update_clear_lifecycle() -> None:
+    events = _run(_manager(), [0.1, 0.3, 0.3, 0.8, 0.8, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05, None])
+    assert events == [(1, "raised", "caution"), (3, "updated", "warning"), (10, "cleared", "warning")]
+
+
+def test_probability_hovering_at_the_threshold_does_not_flap() -> None:
+    hovering = [0.21, 0.19, 0.22, 0.18, 0.2, 0.17, 0.23, 0.16, 0.19, 0.21] * 3
+    assert _run(_manager(), hovering) == [(0, "raised", "caution")]
+
+
+def test_brief_dropouts_do_not_clear_an_alert() -> None:
+    seq = [0.6, None, None, 0.6, 0.05, 0.05, 0.05, 0.6, None, None, None, None]
+    assert _run(_manager(), seq) == [(0, "raised", "warning")]
+
+
+def test_level_falls_only_after_holding_below() -> None:
+    seq = [0.6, 0.45, 0.55, 0.45, 0.45, 0.45, 0.45, 0.45, 0.45]
+    assert _run(_manager(), seq) == [(0, "raised", "warning"), (8, "updated", "caution")]
+
+
+def test_time_to_loss_decides_the_level() -> None:
+    assert _run(_manager(), [0.9], t_los=90.0) == [(0, "raised", "caution")]  # warning needs ≤ 60 s
+    assert _run(_manager(), [0.9], t_los=130.0) == []
+
+
+def test_current_loss_is_the_most_severe_level() -> None:
+    manager = _manager()
+    (event,) = manager.update(T0, [_conflict(0.01, current=True)], lambda a: "cv")
+    assert (event.event, event.level, event.current_los, event.time_to_los_s) == ("raised", "warning", True, 0.0)
+
+
+def test_each_episode_gets_its_own_stable_id() -> None:
+    def ids():
+        sink = ListSink()
+        manager = _manager(sink)
+        _run(manager, [0.6] + [None] * 6 + [0.6])
+        return [e.alert_id for e in sink.events]
+
+    first = ids()
+    assert len(first) == 3 and first[0] == first[1] != first[2]  # raised, cleared; raised again
+    assert ids() == first  # a replay of the same input gives the same ids
+
+
+def test_mixed_predictors_are_named_together() -> None:
+    (event,) = _manager().update(T0, [_conflict(0.7)], {"A1B2C3": "gmrnet", "sys1": "cv"})
+    assert event.predictor == "cv+gmrnet"
+
+
+def test_jsonl_record_has_the_documented_keys_in_order(tmp_path) -> None:
+    path = tmp_path / "alerts.jsonl"
+    path.write_text('{"earlier": "run"}\n')
+    manager = _manager(JsonlSink(str(path)))
+    manager.update(T0 + 12.0, [_conflict(0.64127, 37.0)], {"A1B2C3": "gmrnet", "sys1": "gmrnet"})
+    # Written and flushed before close: a crash now would lose nothing.
+    lines = path.read_text().splitlines()
+    assert lines[0] == '{"earlier": "run"}' and len(lines) == 2
+    record = json.loads(lines[1])
+    assert list(record) == ["time", "event", "level", "aircraft", "probability", "time_to_los_s",
+                            "min_horizontal_m", "min_vertical_m", "predictor", "current_los", "alert_id"]
+    assert record == {"time": T0 + 12.0, "event": "raised", "level": "warning", "aircraft": ["A1B2C3", "sys1"],
+                      "probability": 0.641, "time_to_los_s": 37.0, "min_horizontal_m": 140.2,
+                      "min_vertical_m": 12.5, "predictor": "gmrnet", "current_los": False,
+                      "alert_id": record["alert_id"]}
+    assert len(record["alert_id"]) == 8
+    manager.close(T0 + 13.0)
+
+
+def test_jsonl_to_stdout(capsys) -> None:
+    manager = _manager(JsonlSink("-"))
+    manager.update(T0, [_conflict(0.3)], lambda a: "cv")
+    manager.close(T0 + 1)
+    assert json.loads(capsys.readouterr().out)["event"] == "raised"
+
+
+def test_log_sink_warns_on_raise_and_informs_on_clear(caplog) -> None:
+    manager = _manager(LogSink(logging.getLogger("test.alerts")))
+    with caplog.at_level(logging.INFO, logger="test.alerts"):
+        _run(manager, [0.7] + [None] * 6)
+    assert [r.levelname for r in caplog.records] == ["WARNING", "INFO"]
+    assert "A1B2C3" in caplog.records[0].getMessage() and "raised" in caplog.records[0].getMessage()
+
+
+def test_close_flushes_sinks() -> None:
+    sink = ListSink()
+    manager = _manager(sink)
+    _run(manager, [0.7])
+    manager.close(T0 + 1)
+    assert sink.closed and len(sink.events) == 1
+
+
+def test_levels_are_required() -> None:
+    with pytest.raises(ValueError):
+        AlertManager((), CFG.hysteresis, [])

@@ -1,0 +1,163 @@
+"""Conflict detection agrees with straight-line closest approach and only compares near pairs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from utm_predict.config import Separation
+from utm_predict.conflict import ConflictDetector
+from utm_predict.predict.base import PAST_STEPS, PastBatch
+from utm_predict.predict.cv import ConstantVelocityPredictor
+
+H, V = 609.6, 76.2
+LOOKAHEAD = 120.0
+
+
+def _detector() -> ConflictDetector:
+    return ConflictDetector(Separation(H, V), LOOKAHEAD)
+
+
+def _predict(now, velocity):
+    """Straight-line pasts through `now` at `velocity`, predicted by the constant-velocity predictor."""
+    now, velocity = np.asarray(now, float), np.asarray(velocity, float)
+    past = now[:, None] + np.arange(-(PAST_STEPS - 1), 1)[None, :, None] * velocity[:, None]
+    return ConstantVelocityPredictor().predict(PastBatch.single_scene(past), 1, np.random.default_rng(0))
+
+
+def _detect(now, velocity, on_ground=(False, False), ids=("AAAAAA", "BBBBBB")):
+    samples = _predict(now, velocity)
+    return _detector().detect(list(ids), np.asarray(now, float), samples, np.asarray(on_ground))
+
+
+def _closed_form_entry(dp, dv) -> float | None:
+    """First time in [0, lookahead] with |Δp_h + Δv_h t| < H and |Δz + Δv_z t| < V, or None."""
+    a = dv[0] ** 2 + dv[1] ** 2
+    b = 2 * (dp[0] * dv[0] + dp[1] * dv[1])
+    c = dp[0] ** 2 + dp[1] ** 2 - H**2
+    if a == 0:
+        h_lo, h_hi = (-math.inf, math.inf) if c < 0 else (math.inf, -math.inf)
+    else:
+        disc = b * b - 4 * a * c
+        if disc <= 0:
+            return None
+        h_lo, h_hi = (-b - math.sqrt(disc)) / (2 * a), (-b + math.sqrt(disc)) / (2 * a)
+    if dv[2] == 0:
+        v_lo, v_hi = (-math.inf, math.inf) if abs(dp[2]) < V else (math.inf, -math.inf)
+    else:
+        v_lo, v_hi = sorted(((-V - dp[2]) / dv[2], (V - dp[2]) / dv[2]))
+    lo, hi = max(h_lo, v_lo, 0.0), min(h_hi, v_hi, LOOKAHEAD)
+    return lo if lo < hi else None
+
+
+GEOMETRIES = {
+    # name: (positions now, velocities), metres and m/s ENU
+    "head-on": ([[-5000, 0, 300], [5000, 200, 310]], [[50, 0, 0], [-50, 0, 0]]),
+    "crossing": ([[0, -4000, 300], [-3000, 0, 300]], [[0, 60, 0], [45, 0, 0]]),
+    "overtaking": ([[-3000, 100, 500], [0, 0, 500]], [[70, 0, 0], [40, 0, 0]]),
+    "climb-through": ([[0, 0, 300], [300, 0, 0]], [[40, 0, 0], [40, 0, 3]]),
+    "descending crossing": ([[0, -3000, 600], [-2500, 0, 300]], [[0, 50, -4], [50, 0, 0]]),
+}
+
+
+@pytest.mark.parametrize("name", GEOMETRIES)
+def test_time_to_loss_matches_straight_line_closest_approach(name: str) -> None:
+    now, velocity = (np.asarray(x, float) for x in GEOMETRIES[name])
+    entry = _closed_form_entry(now[1] - now[0], velocity[1] - velocity[0])
+    assert entry is not None, "the geometry must lose separation"
+    (conflict,) = _detect(now, velocity)
+    assert conflict.aircraft == ("AAAAAA", "BBBBBB")
+    assert conflict.probability == 1.0 and not conflict.current_los
+    assert abs(conflict.time_to_los_s - entry) <= 1.0
+
+
+def test_closest_approach_distances_of_a_head_on_pass() -> None:
+    (conflict,) = _detect(*GEOMETRIES["head-on"])
+    assert conflict.min_horizontal_m == pytest.approx(200.0, abs=50.0)  # the lateral offset, at 1 s resolution
+    assert conflict.min_vertical_m == pytest.approx(10.0)
+
+
+def test_parallel_tracks_outside_separation_are_not_a_conflict() -> None:
+    assert _detect([[0, 0, 300], [0, 1000, 300]], [[50, 0, 0], [50, 0, 0]]) == []
+    # Same track, one above the other by more than the vertical separation.
+    assert _detect([[0, 0, 300], [0, 0, 400]], [[50, 0, 0], [50, 0, 0]]) == []
+
+
+def test_head_on_that_meets_after_the_lookahead_is_not_a_conflict() -> None:
+    now, velocity = [[-8000, 0, 300], [8000, 0, 300]], [[50, 0, 0], [-50, 0, 0]]  # LoS at 154 s
+    assert _closed_form_entry(np.subtract(*now[::-1]), np.subtract(*velocity[::-1])) is None
+    assert _detect(now, velocity) == []
+
+
+def test_current_loss_of_separation() -> None:
+    (conflict,) = _detect([[0, 0, 300], [300, 0, 320]], [[40, 0, 0], [0, 40, 0]])
+    assert conflict.current_los and conflict.probability == 1.0 and conflict.time_to_los_s == 0.0
+    assert conflict.min_horizontal_m <= 300.0
+
+
+def test_two_parked_aircraft_are_not_a_conflict_but_a_landing_over_one_is() -> None:
+    parked = [[0, 0, 0], [25, 0, 0]]
+    assert _detect(parked, np.zeros((2, 3)), on_ground=(True, True)) == []
+    (conflict,) = _detect([[0, 0, 0], [-3000, 0, 150]], [[0, 0, 0], [50, 0, -2.5]], on_ground=(True, False))
+    assert conflict.probability == 1.0
+
+
+def test_probability_is_the_share_of_losing_sample_pairs() -> None:
+    # A at the origin, hovering; B's 4 samples: two pass through, two stay 2 km away.
+    now = np.array([[0.0, 0, 100], [3000.0, 0, 100]])
+    t = np.arange(1, 121)[:, None]
+    a = np.broadcast_to(now[0], (1, 4, 120, 3))
+    through = now[1] + t * [-50.0, 0, 0]
+    away = now[1] + t * [0.0, 0, 0] + [0, 2000, 0]
+    b = np.stack([through, away, through, away])[None]
+    (conflict,) = _detector().detect(["A", "B"], now, np.concatenate([a, b]), np.zeros(2, bool))
+    assert conflict.probability == pytest.approx((4 * 2) / (4 * 4))
+    assert conflict.time_to_los_s == math.floor((3000 - H) / 50) + 1
+    assert conflict.min_horizontal_m == pytest.approx(0.0)
+
+
+def test_broad_phase_keeps_only_the_near_pair_among_a_thousand() -> None:
+    rng = np.random.default_rng(7)
+    # 1000 aircraft on a 6.25 km grid over 200 km, 15 m/s in random directions: none can meet in 120 s.
+    grid = np.stack(np.meshgrid(np.arange(32), np.arange(32)), -1).reshape(-1, 2)[:1000] * 6250.0 - 100_000
+    heading = rng.uniform(0, 2 * np.pi, 1000)
+    now = np.column_stack([grid, rng.uniform(200, 1500, 1000)])
+    velocity = np.column_stack([15 * np.sin(heading), 15 * np.cos(heading), np.zeros(1000)])
+    # Replace the aircraft at one grid point by a head-on pair converging on it.
+    centre = now[500].copy()
+    now = np.vstack([np.delete(now, 500, axis=0), centre - [1500, 0, 0], centre + [1500, 0, 0]])
+    velocity = np.vstack([np.delete(velocity, 500, axis=0), [[15, 0, 0], [-15, 0, 0]]])
+    ids = [f"{k:06X}" for k in range(len(now))]
+    detector = _detector()
+    conflicts = detector.detect(ids, now, _predict(now, velocity), np.zeros(len(now), bool))
+    assert [c.aircraft for c in conflicts] == [(ids[-2], ids[-1])]
+    assert conflicts[0].time_to_los_s == pytest.approx((3000 - H) / 30, abs=1.0)
+    assert 1 <= detector.last_candidate_pairs <= 10  # of 499,500 pairs
+
+
+def test_bad_shapes_are_refused() -> None:
+    with pytest.raises(ValueError, match="samples"):
+        _detector().detect(["A", "B"], np.zeros((2, 3)), np.zeros((2, 1, 60, 3)), np.zeros(2, bool))
+
+
+def test_broad_phase_never_drops_a_pair_that_loses_separation() -> None:
+    rng = np.random.default_rng(11)
+    a, s = 60, 3
+    now = np.column_stack([rng.uniform(-15_000, 15_000, (a, 2)), rng.uniform(0, 600, a)])
+    velocity = np.column_stack([rng.normal(0, 50, (a, 2)), rng.normal(0, 3, a)])
+    t = np.arange(1, 121)[None, None, :, None]
+    turn = rng.normal(0, 0.3, (a, s, 1, 3))  # the samples fan out
+    samples = now[:, None, None] + t * (velocity[:, None, None] + turn)
+    conflicts = _detector().detect([f"{k:02d}" for k in range(a)], now, samples, np.zeros(a, bool))
+
+    expected = {}
+    for i in range(a):
+        for j in range(i + 1, a):
+            gap = samples[i][:, None] - samples[j][None]
+            los = (np.hypot(gap[..., 0], gap[..., 1]) < H) & (np.abs(gap[..., 2]) < V)
+            if los.any():
+                expected[(f"{i:02d}", f"{j:02d}")] = los.any(axis=-1).mean()
+    assert len(expected) > 3
+    assert {c.aircraft: c.probability for c in conflicts} == pytest.approx(expected)

@@ -1,0 +1,122 @@
+"""ADE/FDE, best of N, grids, scene batching and the evaluate command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from utm_predict import evaluation
+from utm_predict.cli import main
+from utm_predict.data.trajair import Windows, load_windows
+from utm_predict.predict.base import PastBatch
+from utm_predict.predict.cv import ConstantVelocityPredictor
+
+MINI = Path(__file__).parent / "fixtures" / "trajair_mini"
+
+
+def straight_windows(n: int, scenes: np.ndarray | None = None) -> Windows:
+    """Tracks at constant velocity: the constant-velocity predictor is exact on them."""
+    rng = np.random.default_rng(0)
+    start, velocity = rng.normal(size=(n, 1, 3)), rng.normal(scale=0.05, size=(n, 1, 3))
+    t = np.arange(131)[None, :, None]
+    track = start + t * velocity
+    scene = np.arange(n) if scenes is None else scenes
+    return Windows(track[:, :11], track[:, 11:], np.zeros((n, 11, 2)), scene, np.arange(n), np.zeros(n, int))
+
+
+class OffsetPredictor:
+    """Truth shifted by a fixed offset per sample, to make errors known in advance."""
+
+    name = "offset"
+    stochastic = True
+
+    def __init__(self, windows: Windows, offsets_km: list[float], output_steps: int = 120) -> None:
+        self.windows, self.offsets, self.output_steps = windows, np.array(offsets_km), output_steps
+        self.batches: list[np.ndarray] = []
+
+    def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
+        self.batches.append(batch.scene.copy())
+        index = np.flatnonzero(np.isin(self.windows.scene, batch.scene))
+        truth = self.windows.future[index]
+        shift = np.zeros((n_samples, 1, 3))
+        shift[:, 0, 0] = self.offsets[:n_samples]
+        return truth[:, None] + shift[None]
+
+
+def test_best_of_n_keeps_the_lowest_ade_sample_and_its_fde():
+    # Sample 0: ADE 2, FDE 2. Sample 1: ADE 2.5, FDE 0. Best of 2 is sample 0 even with a worse FDE.
+    errors = np.array([[[2.0, 2.0, 2.0, 2.0], [5.0, 5.0, 0.0, 0.0]]])
+    ade, fde, chosen = evaluation.best_of_n(errors)
+    assert ade.tolist() == [2.0] and fde.tolist() == [2.0] and chosen.tolist() == [[2.0] * 4]
+    ade, fde, _ = evaluation.best_of_n(errors, np.array([2, 3]))
+    assert ade.tolist() == [0.0] and fde.tolist() == [0.0]
+
+
+def test_displacement_is_3d_euclidean():
+    truth = np.zeros((1, 2, 3))
+    samples = np.array([[[[3.0, 4.0, 0.0], [1.0, 2.0, 2.0]]]])
+    assert evaluation.displacement_errors(samples, truth).tolist() == [[[5.0, 3.0]]]
+
+
+def test_constant_velocity_is_exact_on_straight_tracks():
+    figures = evaluation.evaluate(ConstantVelocityPredictor(), straight_windows(30), 5, progress=False)
+    assert figures.ade_1hz == pytest.approx(0, abs=1e-12) and figures.fde_10s == pytest.approx(0, abs=1e-12)
+    assert figures.windows == 30 and figures.samples == 5
+
+
+def test_known_offsets_give_known_figures():
+    windows = straight_windows(10)
+    figures = evaluation.evaluate(OffsetPredictor(windows, [0.3, 0.1, 0.7]), windows, 3, progress=False)
+    assert figures.ade_1hz == pytest.approx(0.1) and figures.fde_1hz == pytest.approx(0.1)
+    assert figures.ade_1hz_std == pytest.approx(0.0, abs=1e-12)
+    assert figures.horizon_error == pytest.approx([0.1] * 120)
+    assert figures.seconds_per_step == pytest.approx(figures.predict_seconds / (10 * 120))
+
+
+def test_twelve_point_predictor_gets_ten_second_figures_only():
+    windows = straight_windows(4)
+    figures = evaluation.evaluate(OffsetPredictor(windows, [0.2], output_steps=12), windows, 1, progress=False)
+    assert figures.ade_1hz is None and figures.fde_1hz is None
+    assert figures.ade_10s == pytest.approx(0.2)
+    on_grid = [v for v in figures.horizon_error if v is not None]
+    assert len(on_grid) == 12 and figures.horizon_error[9] == pytest.approx(0.2)
+
+
+def test_batches_hold_whole_scenes():
+    scenes = np.repeat(np.arange(7), [3, 1, 4, 2, 5, 1, 2])
+    batches = evaluation.scene_batches(scenes, max_windows=5)
+    covered = np.concatenate([np.arange(len(scenes))[b] for b in batches])
+    assert np.array_equal(covered, np.arange(len(scenes)))
+    for b in batches:
+        inside = set(scenes[b])
+        assert all(set(np.flatnonzero(scenes == s)) <= set(range(b.start, b.stop)) for s in inside)
+    assert max(b.stop - b.start for b in batches) == 5  # the 5-window scene alone
+    windows = straight_windows(len(scenes), scenes)
+    predictor = OffsetPredictor(windows, [0.0])
+    evaluation.evaluate(predictor, windows, 1, batch_windows=5, progress=False)
+    assert sum(len(b) for b in predictor.batches) == len(scenes)
+
+
+def test_evaluate_command_writes_json_and_plot(tmp_path, capsys):
+    json_path, plot_path = tmp_path / "cv.json", tmp_path / "cv.png"
+    code = main(["evaluate", "--data", str(MINI), "--subset", "7days1", "--predictor", "cv",
+                 "--stride", "10", "--json", str(json_path), "--plot", str(plot_path)])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "windows at stride 10 counted from each scene's first frame" in out
+    record = json.loads(json_path.read_text())
+    windows = load_windows(MINI, "7days1", "test", 10)
+    assert record["results"][0]["windows"] == len(windows)
+    batch = windows.batch()
+    cv = ConstantVelocityPredictor().predict(batch, 1)[:, 0]
+    ade = np.linalg.norm(cv - windows.future, axis=-1).mean()
+    assert record["results"][0]["ade_1hz"] == pytest.approx(ade)
+    assert plot_path.stat().st_size > 1000
+
+
+def test_unknown_predictor_is_a_usage_error(capsys):
+    assert main(["evaluate", "--data", str(MINI), "--subset", "7days1", "--predictor", "nope"]) == 2
+    assert "nope" in capsys.readouterr().err

@@ -1,0 +1,205 @@
+"""Alert lifecycle (raised, updated, cleared) and the sinks that record it.
+
+A pair's alert is raised when it first qualifies for a level. Its level rises
+at once; it falls, and the alert clears, only after the pair has stayed below
+for `hysteresis.clear_after_s`. Clearing also needs the probability to fall
+under the first level's threshold times `clear_probability_factor`, so a pair
+hovering at a threshold keeps one alert instead of flapping.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import sys
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Protocol
+
+from utm_predict.config import AlertLevel, Hysteresis
+from utm_predict.conflict import Conflict
+
+log = logging.getLogger("utm_predict.alerts")
+
+
+@dataclass(frozen=True)
+class AlertEvent:
+    """One alert event. Its figures are those of the pair's latest conflict."""
+
+    time: float  # message time, Unix s
+    event: str  # raised | updated | cleared
+    level: str
+    aircraft: tuple[str, str]  # sorted
+    probability: float
+    time_to_los_s: float
+    min_horizontal_m: float
+    min_vertical_m: float
+    predictor: str
+    current_los: bool
+    alert_id: str
+
+    def to_dict(self) -> dict:
+        return {
+            "time": self.time,
+            "event": self.event,
+            "level": self.level,
+            "aircraft": list(self.aircraft),
+            "probability": round(self.probability, 3),
+            "time_to_los_s": self.time_to_los_s,
+            "min_horizontal_m": round(self.min_horizontal_m, 1),
+            "min_vertical_m": round(self.min_vertical_m, 1),
+            "predictor": self.predictor,
+            "current_los": self.current_los,
+            "alert_id": self.alert_id,
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict())
+
+
+class Sink(Protocol):
+    def emit(self, event: AlertEvent) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class JsonlSink:
+    """One JSON object per line, appended and flushed per event ("-" is stdout)."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self._file = sys.stdout if path == "-" else open(path, "a", encoding="utf-8")
+
+    def emit(self, event: AlertEvent) -> None:
+        self._file.write(event.to_json() + "\n")
+        self._file.flush()  # a crash must not lose an alert already reported
+
+    def close(self) -> None:
+        if self._file is sys.stdout:
+            self._file.flush()
+        else:
+            self._file.close()
+
+
+class LogSink:
+    """One log record per event: WARNING for raised and updated, INFO for cleared."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self.logger = logger
+
+    def emit(self, event: AlertEvent) -> None:
+        a, b = event.aircraft
+        self.logger.log(
+            logging.INFO if event.event == "cleared" else logging.WARNING,
+            "conflict %s %s: %s–%s p=%.2f, %s, closest %.0f m / %.0f m (%s, %s)",
+            event.level, event.event, a, b, event.probability,
+            "separation lost now" if event.current_los else f"loss in {event.time_to_los_s:.0f} s",
+            event.min_horizontal_m, event.min_vertical_m, event.predictor, event.alert_id)
+
+    def close(self) -> None:
+        """Records are already handed to the logging handlers."""
+
+
+class _Alert:
+    """The live episode of one pair."""
+
+    __slots__ = ("alert_id", "level", "conflict", "predictor", "below_since", "released_since")
+
+    def __init__(self, alert_id: str, level: int, conflict: Conflict, predictor: str) -> None:
+        self.alert_id = alert_id
+        self.level = level  # index into the manager's levels
+        self.conflict = conflict  # latest seen
+        self.predictor = predictor
+        self.below_since: float | None = None  # under the current level since
+        self.released_since: float | None = None  # under the clearing threshold (or absent) since
+
+
+class AlertManager:
+    def __init__(self, levels: tuple[AlertLevel, ...], hysteresis: Hysteresis, sinks: list[Sink]) -> None:
+        if not levels:
+            raise ValueError("at least one alert level is needed")
+        self.levels = tuple(levels)
+        self.hysteresis = hysteresis
+        self.sinks = list(sinks)
+        self._clear_below = levels[0].min_probability * hysteresis.clear_probability_factor
+        self._alerts: dict[tuple[str, str], _Alert] = {}
+
+    @property
+    def active(self) -> dict[tuple[str, str], str]:
+        """Pairs with a live alert → their level name."""
+        return {pair: self.levels[a.level].name for pair, a in self._alerts.items()}
+
+    def level_of(self, conflict: Conflict) -> int:
+        """Index of the most severe level the conflict meets, -1 for none."""
+        if conflict.current_los:
+            return len(self.levels) - 1
+        for k in range(len(self.levels) - 1, -1, -1):
+            level = self.levels[k]
+            if conflict.probability >= level.min_probability and conflict.time_to_los_s <= level.max_time_to_los_s:
+                return k
+        return -1
+
+    def update(self, now: float, conflicts: list[Conflict],
+               predictor_of: Callable[[str], str] | Mapping[str, str]) -> list[AlertEvent]:
+        """Advance every pair's alert to `now`; emits and returns the events, sorted by pair."""
+        name_of = predictor_of.__getitem__ if isinstance(predictor_of, Mapping) else predictor_of
+        current = {c.aircraft: c for c in conflicts}
+        hold = self.hysteresis.clear_after_s
+        events = []
+        for pair in sorted(current.keys() | self._alerts.keys()):
+            conflict = current.get(pair)
+            target = -1 if conflict is None else self.level_of(conflict)
+            alert = self._alerts.get(pair)
+            predictor = None if conflict is None else "+".join(sorted({name_of(pair[0]), name_of(pair[1])}))
+            if alert is None:
+                if target >= 0:
+                    alert = _Alert(_alert_id(pair, now), target, conflict, predictor)
+                    self._alerts[pair] = alert
+                    self._emit(events, now, "raised", alert)
+                continue
+            if conflict is not None:
+                alert.conflict, alert.predictor = conflict, predictor
+
+            if conflict is None or conflict.probability < self._clear_below:
+                alert.released_since = now if alert.released_since is None else alert.released_since
+                if now - alert.released_since >= hold:
+                    del self._alerts[pair]
+                    self._emit(events, now, "cleared", alert)
+                    continue
+            else:
+                alert.released_since = None
+
+            if target >= alert.level:
+                alert.below_since = None
+                if target > alert.level:
+                    alert.level = target
+                    self._emit(events, now, "updated", alert)
+            else:
+                alert.below_since = now if alert.below_since is None else alert.below_since
+                lower = max(target, 0)  # an alert that has not cleared holds at least the first level
+                if now - alert.below_since >= hold and lower != alert.level:
+                    alert.level, alert.below_since = lower, None
+                    self._emit(events, now, "updated", alert)
+        return events
+
+    def close(self, now: float) -> None:
+        """On shutdown: live alerts stay as last reported; the sinks are flushed and closed."""
+        if self._alerts:
+            log.info("shutting down at %.1f with %d alert(s) still raised", now, len(self._alerts))
+        for sink in self.sinks:
+            sink.close()
+
+    def _emit(self, events: list[AlertEvent], now: float, kind: str, alert: _Alert) -> None:
+        """Hand the event to every sink as soon as it happens, and collect it."""
+        c = alert.conflict
+        event = AlertEvent(now, kind, self.levels[alert.level].name, c.aircraft, c.probability, c.time_to_los_s,
+                           c.min_horizontal_m, c.min_vertical_m, alert.predictor, c.current_los, alert.alert_id)
+        for sink in self.sinks:
+            sink.emit(event)
+        events.append(event)
+
+
+def _alert_id(pair: tuple[str, str], raised_at: float) -> str:
+    """Short id of one pair episode, the same on every replay of the same input."""
+    return hashlib.blake2s(f"{pair[0]}|{pair[1]}|{raised_at!r}".encode(), digest_size=4).hexdigest()

@@ -1,0 +1,217 @@
+"""ADE/FDE of predictors on TrajAir windows, the way the benchmark papers count them.
+
+Errors are 3-D Euclidean distances in km between predicted and true
+positions. Best of N: per window, the sample with the lowest ADE is kept, and
+its FDE (error at t+120 s) is reported with it. Two grids:
+
+    1 Hz grid  t+1 … t+120 s (120 points), GMR-net's;
+    10 s grid  t+10, t+20 … t+120 s (12 points), TrajAirNet's.
+
+A predictor whose attribute `output_steps` is 12 (TrajAir10) returns
+(A, S, 120, 3) with only the 10 s points meaningful; it gets 10 s grid
+figures only, and its best sample is chosen on that grid. Predictors without
+the attribute are taken as 1 Hz (120).
+
+Predictor calls are batched by whole scenes, so a network that attends over
+an aircraft's neighbours sees all of them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from utm_predict.data.trajair import Windows, load_windows
+from utm_predict.predict.base import FUTURE_STEPS, Predictor
+
+log = logging.getLogger(__name__)
+
+TEN_SECOND_POINTS = np.arange(9, FUTURE_STEPS, 10)  # indices of t+10 … t+120 s
+BATCH_WINDOWS = 1024
+STRIDE_NOTE = "windows at stride {stride} counted from each scene's first frame"
+
+
+def displacement_errors(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(A, S, T, 3) samples and (A, T, 3) truth → (A, S, T) km."""
+    return np.linalg.norm(samples - truth[:, None], axis=-1)
+
+
+def best_of_n(errors: np.ndarray, points: np.ndarray | slice = slice(None)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per window, the sample with the lowest ADE over `points`.
+
+    errors (A, S, T) → ADE (A,), FDE (A,) at the last of `points`, and that
+    sample's error at every step (A, T).
+    """
+    on_grid = errors[:, :, points]
+    best = on_grid.mean(axis=2).argmin(axis=1)
+    chosen = errors[np.arange(len(errors)), best]
+    return chosen[:, points].mean(axis=1), chosen[:, points][:, -1], chosen
+
+
+def scene_batches(scene: np.ndarray, max_windows: int = BATCH_WINDOWS) -> list[slice]:
+    """Slices of consecutive windows, each holding whole scenes and at most max_windows
+    (unless one scene alone is bigger). `scene` must be sorted."""
+    if len(scene) == 0:
+        return []
+    starts = np.flatnonzero(np.r_[True, scene[1:] != scene[:-1]])
+    ends = np.r_[starts[1:], len(scene)]
+    batches, first = [], 0
+    for start, end in zip(starts, ends):
+        if end - first > max_windows and start > first:
+            batches.append(slice(first, int(start)))
+            first = int(start)
+    batches.append(slice(first, len(scene)))
+    return batches
+
+
+@dataclass
+class Figures:
+    """Every figure of one predictor on one window set (km, seconds)."""
+
+    predictor: str
+    windows: int
+    samples: int
+    output_steps: int
+    ade_1hz: float | None
+    ade_1hz_std: float | None
+    fde_1hz: float | None
+    fde_1hz_std: float | None
+    ade_10s: float
+    ade_10s_std: float
+    fde_10s: float
+    fde_10s_std: float
+    predict_seconds: float
+    seconds_per_step: float  # predict() wall time / (windows × 120)
+    horizon_error: list[float | None]  # mean error of the best sample at t+1 … t+120 (None off its grid)
+
+
+def evaluate(predictor: Predictor, windows: Windows, n_samples: int = 5, rng: np.random.Generator | None = None,
+             batch_windows: int = BATCH_WINDOWS, progress: bool = True) -> Figures:
+    """Run `predictor` over all `windows` and score it (see the module doc)."""
+    if len(windows) == 0:
+        raise ValueError("no windows to evaluate")
+    rng = rng if rng is not None else np.random.default_rng(0)
+    output_steps = getattr(predictor, "output_steps", FUTURE_STEPS)
+    if output_steps not in (FUTURE_STEPS, len(TEN_SECOND_POINTS)):
+        raise ValueError(f"{predictor.name}: output_steps must be {FUTURE_STEPS} or {len(TEN_SECOND_POINTS)}")
+    one_hz = output_steps == FUTURE_STEPS
+    # A deterministic predictor's samples are all alike: one is enough.
+    asked = n_samples if predictor.stochastic else 1
+
+    n = len(windows)
+    ade1, fde1, ade10, fde10 = (np.empty(n) for _ in range(4))
+    curve = np.empty((n, FUTURE_STEPS))
+    predict_seconds = 0.0
+    for part in tqdm(scene_batches(windows.scene, batch_windows), desc=predictor.name, disable=not progress,
+                     leave=False):
+        batch = windows.batch(part)
+        started = time.perf_counter()
+        samples = predictor.predict(batch, asked, rng)
+        predict_seconds += time.perf_counter() - started
+        if samples.shape != (len(batch), asked, FUTURE_STEPS, 3):
+            raise ValueError(f"{predictor.name}: predict returned {samples.shape}, "
+                             f"expected {(len(batch), asked, FUTURE_STEPS, 3)}")
+        errors = displacement_errors(samples, windows.future[part])
+        ade10[part], fde10[part], chosen10 = best_of_n(errors, TEN_SECOND_POINTS)
+        if one_hz:
+            ade1[part], fde1[part], curve[part] = best_of_n(errors)
+        else:
+            curve[part] = chosen10
+
+    if one_hz:
+        horizon = curve.mean(axis=0).tolist()
+    else:
+        horizon = [float(curve[:, i].mean()) if i in TEN_SECOND_POINTS else None for i in range(FUTURE_STEPS)]
+    return Figures(
+        predictor=predictor.name, windows=n, samples=n_samples, output_steps=output_steps,
+        ade_1hz=float(ade1.mean()) if one_hz else None, ade_1hz_std=float(ade1.std()) if one_hz else None,
+        fde_1hz=float(fde1.mean()) if one_hz else None, fde_1hz_std=float(fde1.std()) if one_hz else None,
+        ade_10s=float(ade10.mean()), ade_10s_std=float(ade10.std()),
+        fde_10s=float(fde10.mean()), fde_10s_std=float(fde10.std()),
+        predict_seconds=predict_seconds, seconds_per_step=predict_seconds / (n * FUTURE_STEPS),
+        horizon_error=horizon,
+    )
+
+
+def _pm(mean: float | None, std: float | None) -> str:
+    return "—" if mean is None else f"{mean:.3f} ± {std:.3f}"
+
+
+def format_table(results: list[Figures], title: str) -> str:
+    head = f"{'predictor':<12} {'windows':>7}  {'ADE 1 Hz':>15} {'FDE 1 Hz':>15}  {'ADE 10 s':>15} {'FDE 10 s':>15}  {'s/step':>9}"
+    lines = [title, head, "-" * len(head)]
+    for r in results:
+        lines.append(f"{r.predictor:<12} {r.windows:>7}  {_pm(r.ade_1hz, r.ade_1hz_std):>15} "
+                     f"{_pm(r.fde_1hz, r.fde_1hz_std):>15}  {_pm(r.ade_10s, r.ade_10s_std):>15} "
+                     f"{_pm(r.fde_10s, r.fde_10s_std):>15}  {r.seconds_per_step:>9.2e}")
+    return "\n".join(lines)
+
+
+def draw_horizon(ax, curves: dict[str, list[float | None]], title: str) -> None:
+    """Mean error of the best sample against prediction horizon on `ax`, one line per predictor;
+    a 10 s predictor's points are marked rather than joined as if it had the seconds between."""
+    horizon = np.arange(1, FUTURE_STEPS + 1)
+    for name, curve in curves.items():
+        values = np.array([np.nan if v is None else v for v in curve])
+        known = ~np.isnan(values)
+        ax.plot(horizon[known], values[known], marker="o" if not known.all() else None, markersize=4, label=name)
+    ax.set_xlabel("prediction horizon (s)")
+    ax.set_ylabel("mean error of best sample (km)")
+    ax.set_title(title)
+    ax.set_xlim(0, FUTURE_STEPS)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend()
+
+
+def plot_horizon(curves: dict[str, list[float | None]], path: str | Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    draw_horizon(ax, curves, title)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(data_dir: str, subset: str, split: str, predictors: list[str], checkpoints: list[str],
+        samples: int = 5, stride: int = 10, json_path: str | None = None, plot_path: str | None = None,
+        seed: int = 0) -> list[Figures]:
+    """The `utm-predict evaluate` command: load, score, print, and optionally write JSON and a plot."""
+    from utm_predict.predict.registry import load_predictor
+
+    if len(checkpoints) > len(predictors):
+        raise ValueError("more --checkpoint than --predictor")
+    paths = list(checkpoints) + [None] * (len(predictors) - len(checkpoints))
+    loaded = [load_predictor(name, checkpoint=path) for name, path in zip(predictors, paths)]
+    windows = load_windows(data_dir, subset, split, stride)
+    if len(windows) == 0:
+        raise ValueError(f"{subset}/{split} has no complete 131-frame window")
+    # Each predictor draws from its own generator seeded alike, so figures do not depend on the order given.
+    results = [evaluate(p, windows, samples, np.random.default_rng(seed)) for p in loaded]
+    for r, name, path in zip(results, predictors, paths):
+        if predictors.count(name) > 1:  # one predictor with several checkpoints: tell the rows apart
+            r.predictor = f"{name} ({Path(path).stem if path else 'shipped'})"
+    title = (f"TrajAir {subset}/{split}: {len(windows)} {STRIDE_NOTE.format(stride=stride)}; "
+             f"best of {samples}, km")
+    print(format_table(results, title))
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        record = {"data": str(data_dir), "subset": subset, "split": split, "stride": stride,
+                  "windows_note": STRIDE_NOTE.format(stride=stride), "samples": samples, "seed": seed,
+                  "checkpoints": paths, "results": [asdict(r) for r in results]}
+        Path(json_path).write_text(json.dumps(record, indent=2) + "\n")
+    if plot_path:
+        plot_horizon({r.predictor: r.horizon_error for r in results}, plot_path,
+                     f"TrajAir {subset}/{split}, best of {samples}")
+    return results

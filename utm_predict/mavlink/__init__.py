@@ -1,0 +1,14 @@
+"""The MAVLink edge: sources of (time, message), decoding to Observations, tlog files.
+
+    open_source(url, rejects)   tlog path or pymavlink connection string → MessageSource
+    Decoder(frame, rejects)     message → Observation (SI, local ENU) or None
+    TlogWriter, read_tlog       write and read .tlog files
+    encode_adsb_vehicle, encode_global_position_int   MAVLink packets from SI values
+"""
+
+from utm_predict.mavlink.decode import Decoder, Observation
+from utm_predict.mavlink.source import MessageSource, feed, open_source
+from utm_predict.mavlink.tlog import TlogWriter, encode_adsb_vehicle, encode_global_position_int, read_tlog
+
+__all__ = ["Decoder", "MessageSource", "Observation", "TlogWriter", "encode_adsb_vehicle",
+           "encode_global_position_int", "feed", "open_source", "read_tlog"]

@@ -1,0 +1,256 @@
+"""GMR-net (Xiang & Chen) and the TrajAirNet baselines behind the predictor interface.
+
+GMR-net: the guide network proposes 12 points at 10 s; a Gaussian mixture
+over [past, guide, 1 Hz future] is conditioned on [past, guide] and turns each
+guide into a 120-point future. One guide (z ~ N(0, I)) per sample, then one
+mixture draw per guide.
+
+x = [past, absolute km (33), guide as offsets from the present (36)];
+y = the future as offsets from the present (360), optionally as PCA
+coefficients. All km, model frame.
+
+TrajAir10 and TrajAir1 are the guide network alone, asked for 12 points at
+10 s or for all 120 at 1 s. TrajAir10's 12 points are interpolated linearly
+(from the present) to the 1 Hz grid so the daemon can use it; `output_steps`
+tells the evaluation which points it really predicts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from utm_predict.data.trajair import Windows
+from utm_predict.predict import checkpoint as ckpt
+from utm_predict.predict.base import FUTURE_STEPS, PAST_STEPS, PastBatch
+from utm_predict.predict.guide import GuideConfig, GuideNet
+from utm_predict.predict.mixture import EMReport, GaussianMixture, LinearBasis, fit_gaussian_mixture
+
+PAST_FEATURES = PAST_STEPS * 3
+GUIDE_SOURCES = ("prior", "mean", "posterior")
+
+
+@dataclass(frozen=True)
+class GMRNetSettings:
+    components: int = 60
+    reg_covar: float = 1e-4  # km² (or km² per PCA coefficient) on each covariance diagonal
+    basis: int | None = 24  # PCA coefficients for the future; None fits all 360 values
+    # Which guide the mixture is fitted with: a prior draw as at test time, the
+    # z = 0 decode, or the decode of the posterior mean given the true future.
+    guide_source: str = "prior"
+    guide_draws: int = 1  # prior guides per training window (each one a mixture training vector)
+    max_iter: int = 100
+    tol: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.guide_source not in GUIDE_SOURCES:
+            raise ValueError(f"guide_source must be one of {', '.join(GUIDE_SOURCES)}, got {self.guide_source!r}")
+
+
+def _tensor(a: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a, dtype=np.float32))
+
+
+def _draw_latent(rng: np.random.Generator, shape: tuple[int, ...]) -> torch.Tensor:
+    """z from the caller's generator, so a seeded rng repeats predictions exactly."""
+    return torch.from_numpy(rng.standard_normal(shape, dtype=np.float32))
+
+
+def mixture_inputs(past: np.ndarray, guide: np.ndarray) -> np.ndarray:
+    """(N, 11, 3) past and (N, D, 12, 3) guides → (N·D, 69) conditioning vectors, window-major."""
+    n, d = guide.shape[:2]
+    offsets = (guide - past[:, None, -1:, :]).reshape(n, d, -1)
+    past_flat = np.broadcast_to(past.reshape(n, 1, PAST_FEATURES), (n, d, PAST_FEATURES))
+    return np.concatenate([past_flat, offsets], -1).reshape(n * d, -1)
+
+
+class FastConditional:
+    """Sampling from a `ConditionalMixture` in float32 torch, for the 50 ms budget.
+
+    The component log-likelihoods of all queries are one matrix product with
+    the stacked whiteners; the chosen component's regression and conditional
+    Cholesky factor are gathered per query and applied as batched products.
+    """
+
+    def __init__(self, conditional) -> None:
+        k, dx, _ = conditional.whitener.shape
+        self.k, self.dx = k, dx
+        self.whitener = _tensor(conditional.whitener.reshape(k * dx, dx).T.copy())  # (dx, K·dx)
+        self.whitened_mean = _tensor(conditional.whitened_mean.reshape(k * dx))
+        self.log_norm = torch.as_tensor(conditional.log_norm, dtype=torch.float32)
+        self.regression = _tensor(conditional.regression)  # (K, dy, dx)
+        self.y_offset = _tensor(conditional.y_offset)
+        self.chol = _tensor(conditional.chol_cond)  # (K, dy, dy)
+
+    def posterior(self, x: torch.Tensor) -> torch.Tensor:
+        """(Q, K) p(component | x), from log-likelihoods (softmax is the log-sum-exp normalisation)."""
+        white = (x @ self.whitener - self.whitened_mean).view(len(x), self.k, self.dx)
+        return torch.softmax(self.log_norm - 0.5 * (white * white).sum(-1), dim=1)
+
+    def sample_one(self, x: torch.Tensor, uniform: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """x (Q, dx) → (Q, dy): one draw per query, from uniforms (Q,) in [0, 1) and normals (Q, dy)."""
+        cdf = torch.cumsum(self.posterior(x), dim=1)
+        threshold = (uniform * cdf[:, -1]).unsqueeze(1)
+        component = torch.searchsorted(cdf, threshold, right=True).squeeze(1).clamp(max=self.k - 1)
+        mean = self.y_offset[component] + torch.bmm(self.regression[component], x.unsqueeze(-1)).squeeze(-1)
+        return mean + torch.bmm(self.chol[component], noise.unsqueeze(-1)).squeeze(-1)
+
+
+class TrajAirNetPredictor:
+    """The guide network alone: TrajAir10 (12 points at 10 s) or TrajAir1 (120 at 1 s)."""
+
+    stochastic = True
+
+    def __init__(self, net: GuideNet, name: str) -> None:
+        self.net = net.eval()
+        self.name = name
+        self.output_steps = net.config.output_steps
+
+    def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
+        with torch.inference_mode():
+            z = _draw_latent(rng, (len(batch), n_samples, self.net.config.latent_dim))
+            points = self.net.sample(_tensor(batch.positions), _tensor(batch.wind),
+                                     torch.as_tensor(batch.scene), n_samples, z=z).double().numpy()
+        if self.output_steps == FUTURE_STEPS:
+            return points
+        # linear in time between the present and each predicted point
+        step = self.net.config.step_s
+        present = np.broadcast_to(batch.positions[:, None, None, -1], (*points.shape[:2], 1, 3))
+        knots = np.concatenate([present, points], axis=2)
+        t = np.arange(1, FUTURE_STEPS + 1)
+        left = (t - 1) // step
+        frac = ((t - left * step) / step)[:, None]
+        return knots[:, :, left] * (1 - frac) + knots[:, :, left + 1] * frac
+
+
+class GMRNetPredictor:
+    name = "gmrnet"
+    stochastic = True
+    output_steps = FUTURE_STEPS
+
+    def __init__(self, net: GuideNet, mixture: GaussianMixture, basis: LinearBasis | None,
+                 settings: GMRNetSettings, data: dict | None = None, seed: int = 0) -> None:
+        self.x_dim = PAST_FEATURES + net.config.output_steps * 3
+        expected = self.x_dim + (basis.size if basis is not None else FUTURE_STEPS * 3)
+        if mixture.dim != expected:
+            raise ValueError(f"mixture has {mixture.dim} dimensions, expected {expected}")
+        self.net = net.eval()
+        self.mixture, self.basis, self.settings = mixture, basis, settings
+        self.data = data or {}
+        self.seed = seed
+        self.conditional = mixture.condition(slice(0, self.x_dim))
+        self.fast = FastConditional(self.conditional)
+        self.y_dim = self.conditional.y_dim
+        if basis is not None:  # decode PCA coefficients straight to 1 Hz offsets inside torch
+            self.basis_components = _tensor(basis.components)
+            self.basis_mean = _tensor(basis.mean)
+
+    def guides(self, batch: PastBatch, z: torch.Tensor) -> torch.Tensor:
+        """(A, S, 12, 3) km guides for latents z (A, S, latent)."""
+        return self.net.sample(_tensor(batch.positions), _tensor(batch.wind), torch.as_tensor(batch.scene),
+                               z.shape[1], z=z)
+
+    def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
+        a = len(batch)
+        with torch.inference_mode():
+            z = _draw_latent(rng, (a, n_samples, self.net.config.latent_dim))
+            uniform = torch.from_numpy(rng.random(a * n_samples, dtype=np.float32))
+            noise = _draw_latent(rng, (a * n_samples, self.y_dim))
+            guide = self.guides(batch, z).numpy()
+            x = _tensor(mixture_inputs(batch.positions, guide))
+            y = self.fast.sample_one(x, uniform, noise)
+            if self.basis is not None:
+                y = y @ self.basis_components + self.basis_mean
+            offsets = y.double().numpy().reshape(a, n_samples, FUTURE_STEPS, 3)
+        return offsets + batch.positions[:, None, -1:, :]
+
+    @staticmethod
+    def training_guides(net: GuideNet, windows: Windows, source: str, draws: int, seed: int) -> np.ndarray:
+        """(N, draws, 12, 3) km: the guides the mixture is fitted with (see GMRNetSettings.guide_source)."""
+        past, wind, scene = _tensor(windows.past), _tensor(windows.wind), torch.as_tensor(windows.scene)
+        with torch.inference_mode():
+            if source == "prior":
+                guide = net.sample(past, wind, scene, draws, torch.Generator().manual_seed(seed))
+            elif source == "mean":
+                guide = net.sample(past, wind, scene, 1, z=torch.zeros(len(windows), 1, net.config.latent_dim))
+            else:
+                guide = net.posterior_mean(past, wind, scene, _tensor(windows.future))[:, None]
+        return guide.double().numpy()
+
+    @classmethod
+    def fit(cls, net: GuideNet, windows: Windows, settings: GMRNetSettings = GMRNetSettings(), seed: int = 0,
+            data: dict | None = None, progress: bool = True) -> tuple["GMRNetPredictor", EMReport]:
+        draws = settings.guide_draws if settings.guide_source == "prior" else 1
+        guide = cls.training_guides(net, windows, settings.guide_source, draws, seed)
+        x = mixture_inputs(windows.past, guide)
+        y = (windows.future - windows.past[:, -1:]).reshape(len(windows), -1)
+        basis = LinearBasis.fit(y, settings.basis) if settings.basis is not None else None
+        target = basis.encode(y) if basis is not None else y
+        target = np.repeat(target, draws, axis=0)  # x rows run window-major, draws within
+        mixture, report = fit_gaussian_mixture(np.hstack([x, target]), settings.components, settings.reg_covar,
+                                               settings.max_iter, settings.tol, seed=seed, progress=progress)
+        data = dict(data or {}, mixture_windows=int(len(windows)))
+        return cls(net, mixture, basis, settings, data, seed), report
+
+    def to_checkpoint(self, trajair1: GuideNet | None = None, figures: dict | None = None) -> ckpt.Checkpoint:
+        arrays = {"weights": self.mixture.weights, "means": self.mixture.means,
+                  "covariances": self.mixture.covariances}
+        if self.basis is not None:
+            arrays |= {"basis_mean": self.basis.mean, "basis_components": self.basis.components,
+                       "basis_explained": self.basis.explained}
+        settings = dict(asdict(self.settings), guide_config=_config_dict(self.net.config))
+        state = {"guide": self.net.state_dict()}
+        if trajair1 is not None:
+            settings["trajair1_config"] = _config_dict(trajair1.config)
+            state["trajair1"] = trajair1.state_dict()
+        data = dict(self.data, **({"figures": figures} if figures else {}))
+        return ckpt.Checkpoint("gmrnet", settings, data, self.seed, arrays, state)
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: ckpt.Checkpoint) -> "GMRNetPredictor":
+        settings = dict(checkpoint.settings)
+        net = _net_from(checkpoint, settings.pop("guide_config"), "guide")
+        settings.pop("trajair1_config", None)
+        try:
+            fit_settings = GMRNetSettings(**settings)
+        except TypeError as exc:
+            raise ckpt.CheckpointError(f"gmrnet checkpoint settings do not match this build: {exc}") from None
+        mixture = GaussianMixture(checkpoint.array("weights"), checkpoint.array("means"),
+                                  checkpoint.array("covariances"))
+        basis = None
+        if fit_settings.basis is not None:
+            basis = LinearBasis(checkpoint.array("basis_mean"), checkpoint.array("basis_components"),
+                                checkpoint.array("basis_explained"))
+        return cls(net, mixture, basis, fit_settings, checkpoint.data, checkpoint.seed)
+
+
+def _config_dict(config: GuideConfig) -> dict:
+    d = config.to_dict()
+    d["tcn_channels"] = list(d["tcn_channels"])  # plain types only in a weights-only checkpoint
+    return d
+
+
+def _net_from(checkpoint: ckpt.Checkpoint, config: dict, key: str) -> GuideNet:
+    if key not in checkpoint.state:
+        raise ckpt.CheckpointError(f"{checkpoint.kind} checkpoint has no {key!r} network")
+    net = GuideNet(GuideConfig.from_dict(config))
+    try:
+        net.load_state_dict(checkpoint.state[key])
+    except RuntimeError as exc:
+        raise ckpt.CheckpointError(f"{key} network does not match its stored config: {exc}") from None
+    return net.eval()
+
+
+def load_gmrnet(checkpoint: ckpt.Checkpoint) -> GMRNetPredictor:
+    return GMRNetPredictor.from_checkpoint(checkpoint)
+
+
+def load_trajair(checkpoint: ckpt.Checkpoint, name: str) -> TrajAirNetPredictor:
+    """'trajair10': the GMR-net guide network itself; 'trajair1': the 120-point network stored beside it."""
+    if name == "trajair10":
+        return TrajAirNetPredictor(_net_from(checkpoint, checkpoint.settings["guide_config"], "guide"), name)
+    if "trajair1_config" not in checkpoint.settings:
+        raise ckpt.CheckpointError(f"{checkpoint.kind} checkpoint holds no TrajAir1 network")
+    return TrajAirNetPredictor(_net_from(checkpoint, checkpoint.settings["trajair1_config"], "trajair1"), name)

@@ -1,0 +1,278 @@
+"""Kalman track per aircraft, the track table and its 1 Hz history.
+
+Each aircraft has a filterpy `KalmanFilter` over the state
+[e, n, u, ve, vn, vu] (m, m/s, daemon ENU frame) with a constant-velocity
+model and discrete white-noise acceleration process noise, horizontal and
+vertical apart. It measures position, and velocity too when a report carries
+one.
+
+Each track also keeps its filtered state on every whole second of message
+time it has passed (the filter's prediction to that second, or its posterior
+when a report falls on it), in a small ring buffer. A snapshot reads the last
+11 of those seconds for all tracks at once: the past that a predictor needs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from utm_predict.config import Ground, Tracking
+from utm_predict.rejects import Rejects
+
+if TYPE_CHECKING:
+    from utm_predict.mavlink.decode import Observation
+
+log = logging.getLogger("utm_predict.tracking")
+
+HISTORY_STEPS = 11  # now-10 … now at 1 Hz
+RING_SECONDS = 16  # whole seconds kept per track: the 11 of a snapshot plus room for a late snapshot time
+MAX_GAP_S = 2.0  # a history with a longer silence between updates is not a real 1 Hz history
+# A track whose reports have all been gated for this long, while they agree with
+# each other, restarts where they are: one bad fix cannot lock a track out.
+REINIT_AFTER_S = 5.0
+# Velocity report noise (1 sigma). ADS-B NACv 2 bounds horizontal velocity error
+# at 3 m/s (95 %); the vertical rate is often barometric and noisier for its size.
+VELOCITY_NOISE_HORIZONTAL_MS = 1.5
+VELOCITY_NOISE_VERTICAL_MS = 1.0
+# Velocity uncertainty (1 sigma) of a track started from a position alone:
+# anything from parked to a fast approach.
+INITIAL_VELOCITY_SIGMA_MS = np.array([60.0, 60.0, 10.0])
+
+_NO_SECOND = np.iinfo(np.int64).min  # ring slot never written
+
+
+@dataclass(frozen=True)
+class TrackSnapshot:
+    """All tracks at one message time.
+
+    positions:  (A, 11, 3) m ENU, filtered, at now-10, now-9, …, now.
+    velocities: (A, 3) m/s ENU at now.
+    complete:   (A,) bool, True when the 11 points are a real 1 Hz history: the
+                track was updated throughout, never silent for more than 2 s.
+                Otherwise the seconds before the track began are filled by
+                back-extrapolating its earliest point with the current velocity.
+    on_ground:  (A,) bool, slower than ground.max_speed_ms and lower than
+                ground.max_height_m above the reference.
+    """
+
+    time: float
+    ids: list[str]
+    positions: np.ndarray
+    velocities: np.ndarray
+    complete: np.ndarray
+    on_ground: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+class Track:
+    """One aircraft's filter, its 1 Hz ring of states and its gating state."""
+
+    __slots__ = ("aircraft_id", "kind", "callsign", "kf", "time", "continuous_since", "ring", "ring_second",
+                 "gated_first", "gated_last")
+
+    def __init__(self, obs: "Observation", kf: KalmanFilter) -> None:
+        self.aircraft_id = obs.aircraft_id
+        self.kind = obs.kind
+        self.callsign = obs.callsign
+        self.kf = kf
+        self.time = obs.time  # of the last update
+        self.continuous_since = obs.time  # start of the history without a gap over MAX_GAP_S
+        self.ring = np.zeros((RING_SECONDS, 6))
+        self.ring_second = np.full(RING_SECONDS, _NO_SECOND, dtype=np.int64)
+        # First and last (time, position) of the current run of gated reports.
+        self.gated_first: tuple[float, np.ndarray] | None = None
+        self.gated_last: tuple[float, np.ndarray] | None = None
+        self.record_posterior()
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.kf.x[:3]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.kf.x[3:]
+
+    def record_prediction(self, until: float) -> None:
+        """The prior state at each whole second after the last update and before `until`."""
+        last = math.ceil(until) - 1
+        # Usually one second; older ones than the ring holds would be overwritten anyway.
+        for second in range(max(math.floor(self.time) + 1, last - RING_SECONDS + 1), last + 1):
+            slot = second % RING_SECONDS
+            self.ring[slot] = self.kf.x
+            self.ring[slot, :3] += (second - self.time) * self.kf.x[3:]
+            self.ring_second[slot] = second
+
+    def record_posterior(self) -> None:
+        if self.time == math.floor(self.time):
+            slot = int(self.time) % RING_SECONDS
+            self.ring[slot] = self.kf.x
+            self.ring_second[slot] = int(self.time)
+
+
+class TrackTable:
+    """Tracks by aircraft id, fed one observation at a time."""
+
+    def __init__(self, tracking: Tracking, ground: Ground, rejects: Rejects) -> None:
+        self.tracking = tracking
+        self.ground = ground
+        self.rejects = rejects
+        self._tracks: dict[str, Track] = {}
+        sh, sv = tracking.measurement_noise_horizontal_m, tracking.measurement_noise_vertical_m
+        self._h_position = np.eye(3, 6)
+        self._r_position = np.diag([sh**2, sh**2, sv**2])
+        self._h_full = np.eye(6)
+        self._r_full = np.diag([sh**2, sh**2, sv**2, VELOCITY_NOISE_HORIZONTAL_MS**2,
+                                VELOCITY_NOISE_HORIZONTAL_MS**2, VELOCITY_NOISE_VERTICAL_MS**2])
+        # Q(dt) = dt⁴/4 Qpp + dt³/2 Qpv + dt² Qvv, per axis σa² [[dt⁴/4, dt³/2], [dt³/2, dt²]].
+        acc_var = np.array([tracking.process_noise_horizontal_ms2] * 2 + [tracking.process_noise_vertical_ms2]) ** 2
+        self._q_pp = np.zeros((6, 6))
+        self._q_pp[:3, :3] = np.diag(acc_var)
+        self._q_pv = np.zeros((6, 6))
+        self._q_pv[:3, 3:] = self._q_pv[3:, :3] = np.diag(acc_var)
+        self._q_vv = np.zeros((6, 6))
+        self._q_vv[3:, 3:] = np.diag(acc_var)
+        self._eye = np.eye(6)
+        self._shift = np.eye(6, k=3)
+
+    def __len__(self) -> int:
+        return len(self._tracks)
+
+    def __contains__(self, aircraft_id: str) -> bool:
+        return aircraft_id in self._tracks
+
+    def track(self, aircraft_id: str) -> Track | None:
+        return self._tracks.get(aircraft_id)
+
+    def update(self, obs: "Observation") -> bool:
+        """Fold one report into its aircraft's track; False when it was rejected (and counted)."""
+        position = np.asarray(obs.position, dtype=float)
+        velocity = None if obs.velocity is None else np.asarray(obs.velocity, dtype=float)
+        # A squared norm is finite only when every component is (and not absurdly large).
+        if position.shape != (3,) or not math.isfinite(position @ position) or not math.isfinite(obs.time):
+            self.rejects.add("non-finite or malformed report", obs.aircraft_id)
+            return False
+        if velocity is not None and (velocity.shape != (3,) or not math.isfinite(velocity @ velocity)):
+            velocity = None  # the position is still good
+        track = self._tracks.get(obs.aircraft_id)
+        if track is None:
+            self._tracks[obs.aircraft_id] = Track(obs, self._new_filter(position, velocity))
+            return True
+        dt = obs.time - track.time
+        if dt == 0:
+            self.rejects.add("duplicate report", f"{obs.aircraft_id} at {obs.time}")
+            return False
+        if dt < 0:
+            self.rejects.add("out-of-order report", f"{obs.aircraft_id} {-dt:.1f} s older than its track")
+            return False
+        x = track.kf.x
+        miss = position - x[:3] - dt * x[3:]
+        # Reports a few ms apart (two receivers) are judged over one second, not on their jitter.
+        implied_speed = math.sqrt(miss @ miss) / max(dt, 1.0)
+        if implied_speed > self.tracking.gate_speed_ms:
+            if self._gated_run_is_established(track, obs.time, position):
+                self._restart(track, obs, position, velocity)
+                return True
+            self.rejects.add("implausible jump", f"{obs.aircraft_id} implies {implied_speed:.0f} m/s")
+            return False
+        track.gated_first = track.gated_last = None
+        track.record_prediction(obs.time)
+        kf = track.kf
+        kf.predict(F=self._eye + dt * self._shift, Q=self._q(dt))
+        if velocity is None:
+            kf.update(position, R=self._r_position, H=self._h_position)
+        else:
+            kf.update(np.concatenate([position, velocity]), R=self._r_full, H=self._h_full)
+        if dt > MAX_GAP_S:
+            track.continuous_since = obs.time
+        track.time = obs.time
+        track.kind, track.callsign = obs.kind, obs.callsign or track.callsign
+        track.record_posterior()
+        return True
+
+    def prune(self, now: float) -> list[str]:
+        """Drop tracks silent for more than drop_after_s; returns their ids."""
+        stale = [a for a, t in self._tracks.items() if now - t.time > self.tracking.drop_after_s]
+        for aircraft_id in stale:
+            del self._tracks[aircraft_id]
+        return stale
+
+    def snapshot(self, now: float) -> TrackSnapshot:
+        ids = sorted(self._tracks)
+        tracks = [self._tracks[a] for a in ids]
+        n = len(tracks)
+        if n == 0:
+            empty = np.zeros(0, dtype=bool)
+            return TrackSnapshot(now, [], np.zeros((0, HISTORY_STEPS, 3)), np.zeros((0, 3)), empty, empty)
+        x = np.array([t.kf.x for t in tracks])  # (A, 6)
+        last = np.array([t.time for t in tracks])
+        since = np.array([t.continuous_since for t in tracks])
+        ring = np.stack([t.ring for t in tracks])  # (A, R, 6)
+        ring_second = np.stack([t.ring_second for t in tracks])  # (A, R)
+
+        times = now - (HISTORY_STEPS - 1) + np.arange(HISTORY_STEPS)  # (11,)
+        seconds = np.floor(times).astype(np.int64)
+        frac = (times - seconds)[None, :, None]
+        slots = seconds % RING_SECONDS
+        stored = ring[:, slots]  # (A, 11, 6)
+        from_ring = stored[..., :3] + frac * stored[..., 3:]
+        velocity = x[:, 3:]
+        # Points at or after the last update are the filter's own prediction.
+        ahead = times[None, :] >= last[:, None]
+        current = x[:, None, :3] + (times[None, :] - last[:, None])[..., None] * velocity[:, None]
+        in_ring = ring_second[:, slots] == seconds[None, :]
+        valid = ahead | in_ring
+        positions = np.where((in_ring & ~ahead)[..., None], from_ring, current)
+        # Seconds before the track began: back from its earliest real point at the current velocity.
+        first = np.argmax(valid, axis=1)
+        anchor = positions[np.arange(n), first]
+        steps = (np.arange(HISTORY_STEPS)[None, :] - first[:, None])[..., None]
+        positions = np.where(valid[..., None], positions, anchor[:, None] + steps * velocity[:, None])
+
+        complete = valid.all(axis=1) & (since <= times[0]) & (now - last <= MAX_GAP_S)
+        speed = np.linalg.norm(velocity, axis=1)
+        on_ground = (speed < self.ground.max_speed_ms) & (positions[:, -1, 2] < self.ground.max_height_m)
+        return TrackSnapshot(now, ids, positions, velocity.copy(), complete, on_ground)
+
+    def _q(self, dt: float) -> np.ndarray:
+        dt2 = dt * dt
+        return (0.25 * dt2 * dt2) * self._q_pp + (0.5 * dt2 * dt) * self._q_pv + dt2 * self._q_vv
+
+    def _new_filter(self, position: np.ndarray, velocity: np.ndarray | None) -> KalmanFilter:
+        kf = KalmanFilter(dim_x=6, dim_z=6)
+        if velocity is None:
+            kf.x = np.concatenate([position, np.zeros(3)])
+            kf.P = np.diag(np.concatenate([np.diag(self._r_position), INITIAL_VELOCITY_SIGMA_MS**2]))
+        else:
+            kf.x = np.concatenate([position, velocity])
+            kf.P = self._r_full.copy()
+        return kf
+
+    def _gated_run_is_established(self, track: Track, time: float, position: np.ndarray) -> bool:
+        """Note a gated report; True once gated reports have agreed with each other for REINIT_AFTER_S."""
+        previous = track.gated_last
+        consistent = previous is not None and (
+            np.linalg.norm(position - previous[1]) / max(time - previous[0], 1.0) <= self.tracking.gate_speed_ms)
+        if not consistent:
+            track.gated_first = (time, position)
+        track.gated_last = (time, position)
+        return time - track.gated_first[0] > REINIT_AFTER_S
+
+    def _restart(self, track: Track, obs: "Observation", position: np.ndarray, velocity: np.ndarray | None) -> None:
+        first_time, first_position = track.gated_first
+        kf = self._new_filter(position, velocity)
+        if velocity is None:
+            # The gated run itself says how the aircraft moves.
+            span = obs.time - first_time
+            kf.x[3:] = (position - first_position) / span
+            kf.P[3:, 3:] = 2.0 * self._r_position / span**2
+        log.info("track %s restarted %.0f m from where it was after %.0f s of gated reports",
+                 obs.aircraft_id, np.linalg.norm(position - track.kf.x[:3]), obs.time - first_time)
+        self._tracks[obs.aircraft_id] = Track(obs, kf)
