@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import time
 
 import numpy as np
@@ -123,6 +124,7 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=20000, help="reports per experiment (runs are sampled)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    logging.getLogger("utm_predict.rejects").setLevel(logging.ERROR)  # gate rejections are counted in the tables
     rng = np.random.default_rng(args.seed)
     cfg = config.load()
     base = cfg.tracking

@@ -27,9 +27,10 @@ def _predict(now, velocity):
     return ConstantVelocityPredictor().predict(PastBatch.single_scene(past), 1, np.random.default_rng(0))
 
 
-def _detect(now, velocity, on_ground=(False, False), ids=("AAAAAA", "BBBBBB")):
+def _detect(now, velocity, on_ground=(False, False), ids=("AAAAAA", "BBBBBB"), at_field_level=None):
     samples = _predict(now, velocity)
-    return _detector().detect(list(ids), np.asarray(now, float), samples, np.asarray(on_ground))
+    return _detector().detect(list(ids), np.asarray(now, float), samples, np.asarray(on_ground),
+                              None if at_field_level is None else np.asarray(at_field_level))
 
 
 def _closed_form_entry(dp, dv) -> float | None:
@@ -102,6 +103,16 @@ def test_two_parked_aircraft_are_not_a_conflict_but_a_landing_over_one_is() -> N
     assert _detect(parked, np.zeros((2, 3)), on_ground=(True, True)) == []
     (conflict,) = _detect([[0, 0, 0], [-3000, 0, 150]], [[0, 0, 0], [50, 0, -2.5]], on_ground=(True, False))
     assert conflict.probability == 1.0
+
+
+def test_a_take_off_roll_past_a_holding_aircraft_is_not_a_conflict_but_a_low_pass_is() -> None:
+    holding, rolling = [0, 80, 0], [-600, 0, 2]
+    velocity = [[0, 0, 0], [40, 0, 0]]
+    assert _detect([holding, rolling], velocity, on_ground=(True, False), at_field_level=(True, True)) == []
+    # The same pass 150 m up is airborne traffic over a parked aircraft.
+    low_pass = [-600, 0, 70]
+    (conflict,) = _detect([holding, low_pass], velocity, on_ground=(True, False), at_field_level=(True, False))
+    assert conflict.current_los
 
 
 def test_probability_is_the_share_of_losing_sample_pairs() -> None:

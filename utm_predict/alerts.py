@@ -14,7 +14,7 @@ import json
 import logging
 import sys
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 from utm_predict.config import AlertLevel, Hysteresis
@@ -165,6 +165,9 @@ class AlertManager:
                 alert.released_since = now if alert.released_since is None else alert.released_since
                 if now - alert.released_since >= hold:
                     del self._alerts[pair]
+                    # A cleared alert reports the pair as it is now, not its last conflict.
+                    alert.conflict = replace(alert.conflict, current_los=False,
+                                             probability=0.0 if conflict is None else conflict.probability)
                     self._emit(events, now, "cleared", alert)
                     continue
             else:

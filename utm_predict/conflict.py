@@ -55,22 +55,26 @@ class ConflictDetector:
         self.last_candidate_pairs = 0  # pairs that passed the broad phase in the last detect()
 
     def detect(self, ids: list[str], now_positions: np.ndarray, samples: np.ndarray,
-               on_ground: np.ndarray) -> list[Conflict]:
+               on_ground: np.ndarray, at_field_level: np.ndarray | None = None) -> list[Conflict]:
         """Conflicts sorted by pair.
 
         ids: A aircraft ids; now_positions: (A, 3) m ENU; samples: (A, S, ≥lookahead, 3)
         m ENU at t+1, t+2, … s; on_ground: (A,) bool (two aircraft on the ground never conflict).
+        at_field_level: (A,) bool, default on_ground: an aircraft on the ground and one at field
+        level (a take-off or landing roll past a holding aircraft) are runway traffic, which
+        airborne separation does not govern, so they are not a conflict either.
         """
         now = np.asarray(now_positions, dtype=float)
         samples = np.asarray(samples, dtype=float)
         on_ground = np.asarray(on_ground, dtype=bool)
+        at_field_level = on_ground if at_field_level is None else np.asarray(at_field_level, dtype=bool) | on_ground
         a = len(ids)
-        if now.shape != (a, 3) or on_ground.shape != (a,) or samples.ndim != 4 or samples.shape[0] != a \
+        if now.shape != (a, 3) or on_ground.shape != (a,) or at_field_level.shape != (a,) or samples.ndim != 4 or samples.shape[0] != a \
                 or samples.shape[3] != 3 or samples.shape[2] < self.lookahead_steps:
             raise ValueError(f"detect: expected ids A, now (A, 3), samples (A, S, >={self.lookahead_steps}, 3), "
                              f"on_ground (A,); got {a}, {now.shape}, {samples.shape}, {on_ground.shape}")
         future = samples[:, :, :self.lookahead_steps]
-        first, second = self._candidates(now, future, on_ground)
+        first, second = self._candidates(now, future, on_ground, at_field_level)
         self.last_candidate_pairs = len(first)
         conflicts = []
         pairs_per_chunk = max(1, CHUNK_ELEMENTS // (future.shape[1] ** 2 * future.shape[2]))
@@ -83,8 +87,9 @@ class ConflictDetector:
         conflicts.sort(key=lambda c: c.aircraft)
         return conflicts
 
-    def _candidates(self, now: np.ndarray, future: np.ndarray, on_ground: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Index pairs (i < j) whose boxes come within the separation, not both on the ground."""
+    def _candidates(self, now: np.ndarray, future: np.ndarray, on_ground: np.ndarray,
+                    at_field_level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Index pairs (i < j) whose boxes come within the separation, not runway traffic."""
         empty = np.zeros(0, dtype=np.int64)
         if len(now) < 2:
             return empty, empty
@@ -103,7 +108,8 @@ class ConflictDetector:
             return empty, empty
         i, j = pairs[:, 0], pairs[:, 1]
         near = np.all(np.abs(centre[i] - centre[j]) <= half[i] + half[j] + self.horizontal_m, axis=1)
-        keep = near & ~(on_ground[i] & on_ground[j])
+        runway = (on_ground[i] & at_field_level[j]) | (at_field_level[i] & on_ground[j])
+        keep = near & ~runway
         order = np.lexsort((j[keep], i[keep]))  # repeatable order, whatever the tree returns
         return i[keep][order], j[keep][order]
 
@@ -135,6 +141,8 @@ class ConflictDetector:
         time_to_los = np.where(current, 0.0, first_second)
 
         n = len(losing)
+        if n == 0:
+            return losing, probability, time_to_los, time_to_los, time_to_los, current
         h2, v2 = h2[losing].reshape(n, -1), v2[losing].reshape(n, -1)
         severity = np.maximum(h2 * (1 / h_sep2), v2 * (1 / v_sep2))  # max(h/H, v/V), squared
         closest = severity.argmin(axis=1)

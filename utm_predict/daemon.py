@@ -123,7 +123,8 @@ class Daemon:
             batch = PastBatch(past_km, np.ascontiguousarray(wind), np.zeros(len(snapshot.ids), dtype=np.int64))
             samples_km = self.predictor.predict(batch, self.n_samples, self.rng)
             samples_m = self.frame_map.to_enu(samples_km)
-            conflicts = self.detector.detect(snapshot.ids, snapshot.positions[:, -1], samples_m, snapshot.on_ground)
+            conflicts = self.detector.detect(snapshot.ids, snapshot.positions[:, -1], samples_m,
+                                             snapshot.on_ground, snapshot.at_field_level)
         events = self.alerts.update(now, conflicts, {i: self.predictor.name for i in snapshot.ids})
         for event in events:
             self.events[event.event] += 1

@@ -59,6 +59,8 @@ class TrackSnapshot:
                 back-extrapolating its earliest point with the current velocity.
     on_ground:  (A,) bool, slower than ground.max_speed_ms and lower than
                 ground.max_height_m above the reference.
+    at_field_level: (A,) bool, lower than ground.max_height_m, whatever the speed
+                (parked, taxiing, or on a take-off or landing roll).
     """
 
     time: float
@@ -67,6 +69,7 @@ class TrackSnapshot:
     velocities: np.ndarray
     complete: np.ndarray
     on_ground: np.ndarray
+    at_field_level: np.ndarray
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -210,7 +213,7 @@ class TrackTable:
         n = len(tracks)
         if n == 0:
             empty = np.zeros(0, dtype=bool)
-            return TrackSnapshot(now, [], np.zeros((0, HISTORY_STEPS, 3)), np.zeros((0, 3)), empty, empty)
+            return TrackSnapshot(now, [], np.zeros((0, HISTORY_STEPS, 3)), np.zeros((0, 3)), empty, empty, empty)
         x = np.array([t.kf.x for t in tracks])  # (A, 6)
         last = np.array([t.time for t in tracks])
         since = np.array([t.continuous_since for t in tracks])
@@ -238,8 +241,9 @@ class TrackTable:
 
         complete = valid.all(axis=1) & (since <= times[0]) & (now - last <= MAX_GAP_S)
         speed = np.linalg.norm(velocity, axis=1)
-        on_ground = (speed < self.ground.max_speed_ms) & (positions[:, -1, 2] < self.ground.max_height_m)
-        return TrackSnapshot(now, ids, positions, velocity.copy(), complete, on_ground)
+        at_field_level = positions[:, -1, 2] < self.ground.max_height_m
+        on_ground = (speed < self.ground.max_speed_ms) & at_field_level
+        return TrackSnapshot(now, ids, positions, velocity.copy(), complete, on_ground, at_field_level)
 
     def _q(self, dt: float) -> np.ndarray:
         dt2 = dt * dt
