@@ -154,18 +154,22 @@ def test_gmrnet_samples_in_the_model_frame(tiny_gmrnet, windows):
     np.testing.assert_array_equal(samples, tiny_gmrnet.predict(windows.batch(), 5, np.random.default_rng(0)))
 
 
-def test_fast_sampler_matches_the_mixture_posterior(tiny_gmrnet, windows):
-    x = np.random.default_rng(0).normal(size=(7, tiny_gmrnet.x_dim)) * 0.1 + tiny_gmrnet.mixture.means[0, :tiny_gmrnet.x_dim]
-    expected = np.exp(tiny_gmrnet.conditional.log_posterior(x))
-    got = tiny_gmrnet.fast.posterior(torch.as_tensor(x, dtype=torch.float32)).numpy()
-    np.testing.assert_allclose(got, expected, atol=1e-4)
-    # with no noise, a draw is its component's regression line
-    q = torch.as_tensor(x, dtype=torch.float32)
-    y = tiny_gmrnet.fast.sample_one(q, torch.zeros(7), torch.zeros(7, tiny_gmrnet.y_dim)).numpy()
+def test_fast_sampler_matches_the_mixture(tiny_gmrnet):
     c = tiny_gmrnet.conditional
-    first = np.argmax(expected > 0, axis=1)  # u = 0 picks the first component with weight
-    line = c.y_offset[first] + np.einsum("qyx,qx->qy", c.regression[first], x)
-    np.testing.assert_allclose(y, line, atol=1e-4)
+    rng = np.random.default_rng(0)
+    x = tiny_gmrnet.mixture.means[rng.integers(0, 2, 6), :tiny_gmrnet.x_dim] + rng.normal(size=(6, tiny_gmrnet.x_dim)) * 0.05
+    shared = torch.as_tensor(x[:3, :33], dtype=torch.float32)  # 3 aircraft × 2 samples
+    own = torch.as_tensor(x[:, 33:].reshape(3, 2, -1), dtype=torch.float32)
+    full = np.concatenate([np.repeat(x[:3, :33], 2, axis=0), x[:, 33:]], axis=1)
+    expected = np.exp(c.log_posterior(full))
+    np.testing.assert_allclose(tiny_gmrnet.fast.posterior(shared, own).reshape(6, -1).numpy(), expected, atol=1e-4)
+    # without noise, a draw lies on the regression line of the component its uniform picks
+    u = np.array([0.1, 0.4, 0.6, 0.9, 0.3, 0.7])
+    y = tiny_gmrnet.fast.sample_one(shared, own, torch.as_tensor(u, dtype=torch.float32).reshape(3, 2),
+                                    torch.zeros(3, 2, tiny_gmrnet.y_dim))
+    picked = (np.cumsum(expected, axis=1) <= u[:, None]).sum(1)
+    line = c.y_offset[picked] + np.einsum("qyx,qx->qy", c.regression[picked], full)
+    np.testing.assert_allclose(y.reshape(6, -1).numpy(), line, rtol=1e-4, atol=1e-4)
 
 
 def test_checkpoint_round_trip(tiny_gmrnet, windows, tmp_path):

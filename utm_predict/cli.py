@@ -26,11 +26,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="monitor a live MAVLink link")
     p.add_argument("--connect", metavar="URL", help="pymavlink connection string (config: connect)")
     _config_args(p)
+    p.add_argument("--metrics-port", type=int, metavar="PORT",
+                   help="serve Prometheus metrics at http://127.0.0.1:PORT/metrics "
+                        "(config: metrics.port, metrics.bind)")
 
     p = sub.add_parser("replay", help="run the daemon over a recorded .tlog on its message time")
     p.add_argument("tlog", metavar="FILE.tlog")
     _config_args(p)
     p.add_argument("--realtime", action="store_true", help="pace the replay at the recorded rate")
+
+    p = sub.add_parser("score-alerts", help="detection rate, lead time and false alerts of an alerts file "
+                                            "against the positions recorded in a .tlog")
+    p.add_argument("--alerts", required=True, metavar="FILE", help="alerts JSON-lines file written by run or replay")
+    p.add_argument("--truth", required=True, metavar="TLOG", help="the recording the alerts were made from")
+    p.add_argument("--config", metavar="FILE", help="YAML file laid over the packaged defaults (separation, ground, "
+                                                    "lookahead, reference)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key (repeatable)")
+    p.add_argument("--json", metavar="FILE", help="write every figure as JSON")
 
     p = sub.add_parser("feed", help="stream a .tlog to a MAVLink link at its recorded pace")
     p.add_argument("tlog", metavar="FILE.tlog")
@@ -74,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _configure(args: argparse.Namespace) -> config_module.Config:
     strings = {key: getattr(args, key) for key in ("alerts", "connect") if getattr(args, key, None)}
+    if getattr(args, "metrics_port", None) is not None:
+        strings["metrics.port"] = args.metrics_port
     cfg = config_module.load(args.config, args.overrides, strings)
     logging.getLogger().setLevel(cfg.log_level)
     return cfg
@@ -100,6 +115,14 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.command == "run":
             return daemon.run_live(cfg)
         return daemon.run_replay(cfg, args.tlog, realtime=args.realtime)
+    if args.command == "score-alerts":
+        from utm_predict import alert_quality
+
+        result = alert_quality.score(config_module.load(args.config, args.overrides), args.alerts, args.truth)
+        print(result.table())
+        if args.json:
+            alert_quality.write_json(result, args.json)
+        return 0
     if args.command == "feed":
         from utm_predict.mavlink import source
 

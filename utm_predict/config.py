@@ -70,6 +70,18 @@ class Wind:
 
 
 @dataclass(frozen=True)
+class CollisionOutput:
+    enabled: bool
+    connect: str | None  # None: the input link of `run`
+
+
+@dataclass(frozen=True)
+class Metrics:
+    port: int | None  # None: no metrics endpoint
+    bind: str
+
+
+@dataclass(frozen=True)
 class Config:
     reference: Reference
     connect: str
@@ -87,6 +99,8 @@ class Config:
     tracking: Tracking
     wind: Wind
     log_level: str
+    collision_output: CollisionOutput
+    metrics: Metrics
 
 
 PREDICTORS = ("cv", "gmr", "gmrnet")
@@ -102,8 +116,8 @@ def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] 
          strings: dict[str, str] | None = None) -> Config:
     """Defaults, then the file at `path`, then `KEY=VALUE` overrides, then `strings`.
 
-    `strings` sets top-level keys to values taken literally (a path or a
-    connection string from a dedicated option, where "-" must stay "-").
+    `strings` sets (dotted) keys to values taken literally (a path, a
+    connection string or a port from a dedicated option, where "-" must stay "-").
     """
     merged = default_mapping()
     if path is not None:
@@ -181,6 +195,12 @@ def _integer(value: Any, key: str, low: int) -> int:
     return value
 
 
+def _boolean(value: Any, key: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"config key {key!r} must be true or false, got {value!r}")
+    return value
+
+
 def _string(value: Any, key: str) -> str:
     if not isinstance(value, str) or not value:
         raise ConfigError(f"config key {key!r} must be a non-empty string, got {value!r}")
@@ -213,6 +233,10 @@ def from_mapping(m: dict[str, Any]) -> Config:
         ))
     lookahead = _number(m["lookahead_s"], "lookahead_s", 0.0, 120.0, low_open=True)
     s, h, g, t, w = m["separation"], m["hysteresis"], m["ground"], m["tracking"], m["wind"]
+    c, mx = m["collision_output"], m["metrics"]
+    if mx["port"] is not None and (isinstance(mx["port"], bool) or not isinstance(mx["port"], int)
+                                   or not 1 <= mx["port"] <= 65535):
+        raise ConfigError(f"config key 'metrics.port' must be null or a TCP port 1-65535, got {mx['port']!r}")
     return Config(
         reference=Reference(
             _number(ref["lat"], "reference.lat", -90.0, 90.0),
@@ -250,4 +274,9 @@ def from_mapping(m: dict[str, Any]) -> Config:
         ),
         wind=Wind(_number(w["from_deg"], "wind.from_deg", 0.0, 360.0), _number(w["speed_ms"], "wind.speed_ms", 0.0)),
         log_level=log_level,
+        collision_output=CollisionOutput(
+            _boolean(c["enabled"], "collision_output.enabled"),
+            None if c["connect"] is None else _string(c["connect"], "collision_output.connect"),
+        ),
+        metrics=Metrics(mx["port"], _string(mx["bind"], "metrics.bind")),
     )

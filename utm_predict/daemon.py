@@ -23,8 +23,10 @@ from utm_predict import geo
 from utm_predict.alerts import AlertManager, JsonlSink, LogSink
 from utm_predict.config import Config
 from utm_predict.conflict import ConflictDetector
+from utm_predict.mavlink import collision
 from utm_predict.mavlink.decode import Decoder
 from utm_predict.mavlink.source import open_source
+from utm_predict.metrics import MetricsServer
 from utm_predict.predict.base import PastBatch, Predictor
 from utm_predict.predict.registry import load_predictor
 from utm_predict.rejects import Rejects
@@ -93,7 +95,9 @@ class Daemon:
         self.advance(time)
         if msg is None:
             return
-        self.messages[msg.get_type()] += 1
+        kind = msg.get_type()
+        # Ids missing from the dialect count as one type: corrupt input can carry any of 2^24 of them.
+        self.messages["UNKNOWN" if kind.startswith("UNKNOWN_") else kind] += 1
         obs = self.decoder.decode(msg, time)
         if obs is not None and self.tracks.update(obs):
             self.aircraft_seen.add(obs.aircraft_id)
@@ -138,7 +142,7 @@ class Daemon:
             self.alerts.close(self.now)
 
     def status_line(self, messages_per_s: float) -> str:
-        return (f"aircraft {len(self.tracks.snapshot(self.now).ids) if self.now is not None else 0}, "
+        return (f"aircraft {len(self.tracks)}, "
                 f"messages/s {messages_per_s:.1f}, rejects {self.rejects.total}, "
                 f"alerts raised {self.events['raised']}, cycle p50 {self.cycle_stats.percentile_ms(50):.1f} ms "
                 f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms")
@@ -162,6 +166,14 @@ def build(cfg: Config) -> Daemon:
     return Daemon(cfg, predictor, sinks)
 
 
+def add_collision_output(daemon: Daemon, source) -> None:
+    """Also send the alerts as MAVLink COLLISION messages, when the config enables it."""
+    if daemon.cfg.collision_output.enabled:
+        sink = collision.open_sink(daemon.cfg.collision_output, daemon.cfg.alert_levels, source)
+        if sink is not None:
+            daemon.alerts.sinks.append(sink)
+
+
 class _StopFlag:
     """Set by SIGINT/SIGTERM; the loop checks it between messages."""
 
@@ -182,6 +194,7 @@ def run_replay(cfg: Config, tlog_path: str, realtime: bool = False) -> int:
     source = open_source(tlog_path, daemon.rejects)
     first_msg_time = first_wall = None
     try:
+        add_collision_output(daemon, source)
         for time, msg in source:
             if stop.event.is_set():
                 break
@@ -205,19 +218,28 @@ def run_live(cfg: Config) -> int:
     stop.install()
     source = open_source(cfg.connect, daemon.rejects)
     log.info("listening on %s with predictor %s", cfg.connect, daemon.predictor.name)
+    # Held while a message is handled, so that a metrics scrape reads the counters between messages.
+    lock = threading.Lock()
+    metrics = None
     last_status = wallclock.monotonic()
     messages_at_status = 0
     try:
+        add_collision_output(daemon, source)
+        if cfg.metrics.port is not None:
+            metrics = MetricsServer(daemon, lock, cfg.metrics.bind, cfg.metrics.port)
         for time, msg in source:
             if stop.event.is_set():
                 break
-            daemon.handle(time, msg)
+            with lock:
+                daemon.handle(time, msg)
             elapsed = wallclock.monotonic() - last_status
             if elapsed >= STATUS_INTERVAL_S:
                 total = sum(daemon.messages.values())
                 log.info("status: %s", daemon.status_line((total - messages_at_status) / elapsed))
                 last_status, messages_at_status = wallclock.monotonic(), total
     finally:
+        if metrics is not None:
+            metrics.close()
         source.close()
         daemon.finish()
     log.info("stopped\n%s", daemon.summary())

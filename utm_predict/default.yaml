@@ -82,3 +82,19 @@ wind:
 
 # Logging level: DEBUG, INFO, WARNING, ERROR.
 log_level: INFO
+
+# Alerts also sent as MAVLink COLLISION messages, for ground stations and autopilots:
+# for each aircraft of the pair, one message naming the other as the threat (src ADSB
+# with its ICAO address, or MAVLINK_GPS_GLOBAL_INT with its system id), threat level LOW
+# for the lower alert levels, HIGH for the most severe, NONE once when the alert clears.
+collision_output:
+  enabled: false
+  # A pymavlink connection string to send on (e.g. udpout:127.0.0.1:14551), or null to
+  # send back on the input link of `run` (a replay has none, so it then sends nothing).
+  connect: null
+
+# Prometheus text metrics over HTTP for `run` (GET /metrics): messages, rejects, tracks,
+# alerts, cycle times. `run --metrics-port PORT` sets the port.
+metrics:
+  port: null              # null: no endpoint
+  bind: "127.0.0.1"       # address to listen on; 0.0.0.0 exposes it to the network

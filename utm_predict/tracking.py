@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -147,6 +148,9 @@ class TrackTable:
 
     def __len__(self) -> int:
         return len(self._tracks)
+
+    def __iter__(self) -> Iterator[Track]:
+        return iter(self._tracks.values())
 
     def __contains__(self, aircraft_id: str) -> bool:
         return aircraft_id in self._tracks

@@ -69,33 +69,61 @@ def mixture_inputs(past: np.ndarray, guide: np.ndarray) -> np.ndarray:
 class FastConditional:
     """Sampling from a `ConditionalMixture` in float32 torch, for the 50 ms budget.
 
-    The component log-likelihoods of all queries are one matrix product with
-    the stacked whiteners; the chosen component's regression and conditional
-    Cholesky factor are gathered per query and applied as batched products.
+    x = [shared, own]: `shared` (the past) is the same for all samples of one
+    aircraft, `own` (the guide) differs per sample. With the shared dimensions
+    first, each whitener L_xx⁻¹ is lower triangular, so the whitened shared
+    rows depend on the past alone and are computed once per aircraft; per
+    sample only the guide block (dg × dg per component) is multiplied. The
+    chosen component's regression and conditional Cholesky factor are then
+    gathered per sample and applied as batched products.
     """
 
-    def __init__(self, conditional) -> None:
-        k, dx, _ = conditional.whitener.shape
-        self.k, self.dx = k, dx
-        self.whitener = _tensor(conditional.whitener.reshape(k * dx, dx).T.copy())  # (dx, K·dx)
-        self.whitened_mean = _tensor(conditional.whitened_mean.reshape(k * dx))
+    def __init__(self, conditional, shared_dims: int, centre: np.ndarray) -> None:
+        w = conditional.whitener
+        k, dx, _ = w.shape
+        if not np.allclose(np.triu(w, 1), 0.0):
+            raise ValueError("whiteners must be lower triangular (x dimensions in order)")
+        p = shared_dims
+        self.k, self.p, self.dg = k, p, dx - p
+        # Queries are centred (in float64 here, float32 at query time) so float32
+        # never subtracts two large whitened values.
+        self.centre = _tensor(centre)
+        self.shared_whitener = _tensor(w[:, :, :p].reshape(k * dx, p).T.copy())  # (p, K·dx)
+        self.own_whitener = _tensor(w[:, p:, p:].reshape(k * self.dg, self.dg).T.copy())  # (dg, K·dg)
+        self.whitened_mean = _tensor(conditional.whitened_mean - w @ centre)  # (K, dx)
         self.log_norm = torch.as_tensor(conditional.log_norm, dtype=torch.float32)
-        self.regression = _tensor(conditional.regression)  # (K, dy, dx)
-        self.y_offset = _tensor(conditional.y_offset)
+        self.shared_regression = _tensor(conditional.regression[:, :, :p].reshape(-1, p).T.copy())  # (p, K·dy)
+        self.own_regression = _tensor(conditional.regression[:, :, p:])  # (K, dy, dg)
+        self.y_offset = _tensor(conditional.y_offset + conditional.regression @ centre)
         self.chol = _tensor(conditional.chol_cond)  # (K, dy, dy)
+        self.dy = self.y_offset.shape[1]
 
-    def posterior(self, x: torch.Tensor) -> torch.Tensor:
-        """(Q, K) p(component | x), from log-likelihoods (softmax is the log-sum-exp normalisation)."""
-        white = (x @ self.whitener - self.whitened_mean).view(len(x), self.k, self.dx)
-        return torch.softmax(self.log_norm - 0.5 * (white * white).sum(-1), dim=1)
+    def centred(self, shared: torch.Tensor, own: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return shared - self.centre[:self.p], own - self.centre[self.p:]
 
-    def sample_one(self, x: torch.Tensor, uniform: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """x (Q, dx) → (Q, dy): one draw per query, from uniforms (Q,) in [0, 1) and normals (Q, dy)."""
-        cdf = torch.cumsum(self.posterior(x), dim=1)
-        threshold = (uniform * cdf[:, -1]).unsqueeze(1)
-        component = torch.searchsorted(cdf, threshold, right=True).squeeze(1).clamp(max=self.k - 1)
-        mean = self.y_offset[component] + torch.bmm(self.regression[component], x.unsqueeze(-1)).squeeze(-1)
-        return mean + torch.bmm(self.chol[component], noise.unsqueeze(-1)).squeeze(-1)
+    def posterior(self, shared: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
+        """shared (A, p), own (A, S, dg) → (A, S, K) p(component | x); softmax is the log-sum-exp step."""
+        shared, own = self.centred(shared, own)
+        a, s = own.shape[:2]
+        white_shared = (shared @ self.shared_whitener).view(a, self.k, -1) - self.whitened_mean
+        past_only = (white_shared[:, :, :self.p] ** 2).sum(-1)  # (A, K)
+        white_own = (own.reshape(a * s, self.dg) @ self.own_whitener).view(a, s, self.k, self.dg)
+        white_own = white_own + white_shared[:, None, :, self.p:]
+        log_joint = self.log_norm - 0.5 * (past_only[:, None] + (white_own ** 2).sum(-1))
+        return torch.softmax(log_joint, dim=-1)
+
+    def sample_one(self, shared: torch.Tensor, own: torch.Tensor, uniform: torch.Tensor,
+                   noise: torch.Tensor) -> torch.Tensor:
+        """One draw per (aircraft, sample): uniforms (A, S) in [0, 1), normals (A, S, dy) → (A, S, dy)."""
+        a, s = own.shape[:2]
+        cdf = torch.cumsum(self.posterior(shared, own), dim=-1)
+        threshold = (uniform * cdf[..., -1]).unsqueeze(-1)
+        component = torch.searchsorted(cdf, threshold, right=True).squeeze(-1).clamp(max=self.k - 1)  # (A, S)
+        shared, own = self.centred(shared, own)
+        from_past = (shared @ self.shared_regression).view(a, self.k, self.dy)
+        mean = (self.y_offset[component] + torch.gather(from_past, 1, component[..., None].expand(a, s, self.dy))
+                + (self.own_regression[component] @ own[..., None]).squeeze(-1))
+        return mean + (self.chol[component] @ noise[..., None]).squeeze(-1)
 
 
 class TrajAirNetPredictor:
@@ -141,7 +169,7 @@ class GMRNetPredictor:
         self.data = data or {}
         self.seed = seed
         self.conditional = mixture.condition(slice(0, self.x_dim))
-        self.fast = FastConditional(self.conditional)
+        self.fast = FastConditional(self.conditional, PAST_FEATURES, mixture.weights @ mixture.means[:, :self.x_dim])
         self.y_dim = self.conditional.y_dim
         if basis is not None:  # decode PCA coefficients straight to 1 Hz offsets inside torch
             self.basis_components = _tensor(basis.components)
@@ -156,11 +184,11 @@ class GMRNetPredictor:
         a = len(batch)
         with torch.inference_mode():
             z = _draw_latent(rng, (a, n_samples, self.net.config.latent_dim))
-            uniform = torch.from_numpy(rng.random(a * n_samples, dtype=np.float32))
-            noise = _draw_latent(rng, (a * n_samples, self.y_dim))
-            guide = self.guides(batch, z).numpy()
-            x = _tensor(mixture_inputs(batch.positions, guide))
-            y = self.fast.sample_one(x, uniform, noise)
+            uniform = torch.from_numpy(rng.random((a, n_samples), dtype=np.float32))
+            noise = _draw_latent(rng, (a, n_samples, self.y_dim))
+            past = _tensor(batch.positions)
+            guide_offsets = (self.guides(batch, z) - past[:, None, -1:]).reshape(a, n_samples, -1)
+            y = self.fast.sample_one(past.reshape(a, PAST_FEATURES), guide_offsets, uniform, noise)
             if self.basis is not None:
                 y = y @ self.basis_components + self.basis_mean
             offsets = y.double().numpy().reshape(a, n_samples, FUTURE_STEPS, 3)

@@ -1,0 +1,145 @@
+"""Alerts as MAVLink COLLISION messages: fields, threat levels, and a replay and a live daemon sending them."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from utm_predict import config, geo
+from utm_predict.alerts import AlertEvent
+from utm_predict.mavlink import encode_adsb_vehicle
+from utm_predict.mavlink.collision import CollisionSink
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = config.load()  # levels caution, warning
+T0 = 1_767_225_600.0
+
+
+class BytesLink:
+    def __init__(self) -> None:
+        self.data = bytearray()
+        self.closed = False
+
+    def write(self, packet: bytes) -> None:
+        self.data += packet
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def _event(kind: str, level: str, pair=("A1B2C3", "sys12")) -> AlertEvent:
+    return AlertEvent(T0, kind, level, pair, 0.8, 37.0, 140.2, 12.5, "cv", False, "abcd1234")
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _drain(connection, wait_s: float) -> list:
+    """COLLISION messages received until none has come for `wait_s`."""
+    messages = []
+    while (msg := connection.recv_match(type="COLLISION", blocking=True, timeout=wait_s)) is not None:
+        messages.append(msg)
+    return messages
+
+
+def test_each_event_names_each_aircraft_of_the_pair_as_the_threat() -> None:
+    link = BytesLink()
+    sink = CollisionSink(CFG.alert_levels, link)
+    for kind, level in (("raised", "caution"), ("updated", "warning"), ("cleared", "warning")):
+        sink.emit(_event(kind, level))
+    sink.close()
+    messages = mavlink.MAVLink(None).parse_buffer(bytes(link.data))
+    assert link.closed and sink.sent == 6 and len(messages) == 6
+    assert [(m.src, m.id) for m in messages[:2]] == [(mavlink.MAV_COLLISION_SRC_ADSB, 0xA1B2C3),
+                                                     (mavlink.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, 12)]
+    assert [m.threat_level for m in messages] == [mavlink.MAV_COLLISION_THREAT_LEVEL_LOW] * 2 + [
+        mavlink.MAV_COLLISION_THREAT_LEVEL_HIGH] * 2 + [mavlink.MAV_COLLISION_THREAT_LEVEL_NONE] * 2
+    first = messages[0]
+    assert first.action == mavlink.MAV_COLLISION_ACTION_REPORT
+    assert (first.time_to_minimum_delta, first.altitude_minimum_delta) == (37.0, 12.5)
+    assert first.horizontal_minimum_delta == pytest.approx(140.2, abs=1e-4)
+    assert first.get_srcSystem() == 255
+
+
+def test_a_failing_link_is_counted_not_raised() -> None:
+    class Broken(BytesLink):
+        def write(self, packet: bytes) -> None:
+            raise OSError("device gone")
+
+    sink = CollisionSink(CFG.alert_levels, Broken())
+    sink.emit(_event("raised", "caution"))
+    assert sink.failed == 2 and sink.sent == 0
+
+
+def test_replay_sends_collision_for_every_alert_event(tmp_path: Path) -> None:
+    port = _free_udp_port()
+    receiver = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+    alerts = tmp_path / "alerts.jsonl"
+    try:
+        result = subprocess.run(
+            [sys.executable, "-m", "utm_predict.cli", "replay", str(ROOT / "replay_logs/encounter_7days4_g146.tlog"),
+             "--alerts", str(alerts), "--set", "predictor=cv", "--set", "collision_output.enabled=true",
+             "--set", f"collision_output.connect=udpout:127.0.0.1:{port}"],
+            capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, result.stderr
+        messages = _drain(receiver, wait_s=1.0)
+    finally:
+        receiver.close()
+    events = [json.loads(line) for line in alerts.read_text().splitlines()]
+    assert any(e["event"] == "raised" and e["aircraft"] == ["A5D0F6", "AB2B09"] for e in events)
+    assert len(messages) == 2 * len(events)
+    threat = {"caution": mavlink.MAV_COLLISION_THREAT_LEVEL_LOW, "warning": mavlink.MAV_COLLISION_THREAT_LEVEL_HIGH}
+    for event, sent in zip(events, zip(messages[0::2], messages[1::2])):
+        assert [m.id for m in sent] == [int(a, 16) for a in event["aircraft"]]
+        assert all(m.src == mavlink.MAV_COLLISION_SRC_ADSB for m in sent)
+        expected = mavlink.MAV_COLLISION_THREAT_LEVEL_NONE if event["event"] == "cleared" else threat[event["level"]]
+        assert all(m.threat_level == expected for m in sent)
+        assert sent[0].time_to_minimum_delta == pytest.approx(event["time_to_los_s"])
+        assert sent[0].horizontal_minimum_delta == pytest.approx(event["min_horizontal_m"], abs=0.06)
+
+
+def test_live_daemon_sends_collision_back_on_its_input_link(tmp_path: Path) -> None:
+    frame = geo.LocalFrame(CFG.reference.lat, CFG.reference.lon, CFG.reference.elevation_m)
+    port = _free_udp_port()
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "utm_predict.cli", "run", "--connect", f"udpin:127.0.0.1:{port}",
+         "--alerts", str(tmp_path / "alerts.jsonl"), "--set", "predictor=cv",
+         "--set", "collision_output.enabled=true"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    link = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+    received = []
+    try:
+        deadline = time.monotonic() + 60.0
+        start = None
+        while not received and time.monotonic() < deadline:
+            start = start or time.monotonic()
+            elapsed = time.monotonic() - start
+            # Head-on at 1,000 m MSL from 3 km apart, closing at 100 m/s: an alert within seconds.
+            for icao, east, heading in ((0xA1B2C3, -1500 + 50 * elapsed, 90.0), (0x4D2F10, 1500 - 50 * elapsed, 270.0)):
+                lat, lon, alt = frame.to_wgs84(np.array([east, 0.0, 1000.0 - CFG.reference.elevation_m]))
+                link.write(encode_adsb_vehicle(icao, float(lat), float(lon), float(alt), heading_deg=heading,
+                                               speed_ms=50.0, climb_ms=0.0))
+            received = _drain(link, wait_s=0.5)
+            if elapsed > 25:  # they have passed: start the encounter again
+                start = None
+    finally:
+        daemon.send_signal(signal.SIGINT)
+        _, err = daemon.communicate(timeout=30)
+        link.close()
+    assert daemon.returncode == 0, err
+    assert received, f"no COLLISION message came back\n{err}"
+    assert sorted(m.id for m in received[:2]) == [0x4D2F10, 0xA1B2C3]

@@ -1,0 +1,105 @@
+"""Alerts as MAVLink COLLISION messages, for ground stations and autopilots on a link.
+
+COLLISION names one threat: `src` and `id` say which aircraft it is (an
+ADS-B ICAO address, or the MAVLink system id of a vehicle reporting
+GLOBAL_POSITION_INT). An alert is about a pair, so each event is sent as two
+messages, each naming one aircraft of the pair as the threat to the other; a
+vehicle ignores the one that names itself.
+
+    threat_level               NONE when the alert clears (sent once), HIGH at the
+                               most severe alert level, LOW at the others
+    time_to_minimum_delta      the alert's time to loss of separation, s
+    altitude_minimum_delta     vertical distance at the closest approach, m
+    horizontal_minimum_delta   horizontal distance at the closest approach, m
+"""
+
+from __future__ import annotations
+
+import logging
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from utm_predict.alerts import AlertEvent
+from utm_predict.config import AlertLevel, CollisionOutput
+from utm_predict.mavlink.source import MessageSource, _connect
+
+log = logging.getLogger(__name__)
+
+# The identity of the daemon on the link: a ground station (255), as its input link uses.
+SYSTEM_ID = 255
+COMPONENT_ID = mavlink.MAV_COMP_ID_ADSB
+
+
+def threat_of(aircraft_id: str) -> tuple[int, int]:
+    """(MAV_COLLISION_SRC, id) of an aircraft id: "A1B2C3" (ICAO, hex) or "sys7" (MAVLink system id)."""
+    if aircraft_id.startswith("sys"):
+        return mavlink.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, int(aircraft_id[3:])
+    return mavlink.MAV_COLLISION_SRC_ADSB, int(aircraft_id, 16)
+
+
+class CollisionSink:
+    """An alert sink (emit/close, as JsonlSink) writing COLLISION packets to `link`.
+
+    link: anything with write(bytes), e.g. a pymavlink connection. A failed
+    write is logged and counted, never raised: the alert is already recorded
+    by the other sinks and the daemon must go on.
+    """
+
+    def __init__(self, levels: tuple[AlertLevel, ...], link, close_link: bool = True) -> None:
+        self._most_severe = levels[-1].name
+        self._link = link
+        self._close_link = close_link
+        self._packer = mavlink.MAVLink(link, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self.sent = 0
+        self.failed = 0
+
+    def threat_level(self, event: AlertEvent) -> int:
+        if event.event == "cleared":
+            return mavlink.MAV_COLLISION_THREAT_LEVEL_NONE
+        if event.level == self._most_severe:
+            return mavlink.MAV_COLLISION_THREAT_LEVEL_HIGH
+        return mavlink.MAV_COLLISION_THREAT_LEVEL_LOW
+
+    def emit(self, event: AlertEvent) -> None:
+        level = self.threat_level(event)
+        for threat in event.aircraft:
+            src, threat_id = threat_of(threat)
+            try:
+                self._packer.collision_send(src, threat_id, mavlink.MAV_COLLISION_ACTION_REPORT, level,
+                                            event.time_to_los_s, event.min_vertical_m, event.min_horizontal_m)
+            except OSError as exc:
+                if not self.failed:
+                    log.warning("cannot send COLLISION (%s); further failures are only counted", exc)
+                self.failed += 1
+            else:
+                self.sent += 1
+
+    def close(self) -> None:
+        if self._close_link:
+            self._link.close()
+
+
+class InputLink:
+    """write(bytes) onto the connection a live source currently holds, while it holds one."""
+
+    def __init__(self, source) -> None:
+        self._source = source
+
+    def write(self, packet: bytes) -> None:
+        # The source may be between a lost connection and its reopening: the packet is dropped.
+        connection = self._source._connection
+        if connection is not None:
+            connection.write(packet)
+
+
+def open_sink(output: CollisionOutput, levels: tuple[AlertLevel, ...], source: MessageSource) -> CollisionSink | None:
+    """The sink `output` asks for: on its own connection, or on the input link of a live `source`.
+
+    None (with a warning) when it asks for the input link and `source` is a tlog.
+    """
+    if output.connect is not None:
+        return CollisionSink(levels, _connect(output.connect))
+    if source.live:
+        return CollisionSink(levels, InputLink(source), close_link=False)
+    log.warning("collision_output.connect is null and a replay has no link to send on: no COLLISION output")
+    return None
