@@ -6,9 +6,10 @@ report of that second). At each second, every pair of aircraft present is
 compared; a pair inside both `separation.horizontal_m` and
 `separation.vertical_m` is losing separation, and consecutive such seconds of
 one pair are one loss of separation episode. Pairs with both aircraft on the
-ground by the config's `ground` rule are left out everywhere, as the daemon
-leaves them out: two parked aircraft are never an episode, and an alert about
-them is a false one.
+ground, or one on the ground and the other at field level (a take-off or
+landing roll past a holding aircraft), are left out everywhere, as the daemon
+leaves them out: they are never an episode, and an alert about them is a
+false one.
 
     detection rate   share of episodes with a raised alert for the pair before
                      the episode's first second, not cleared by then
@@ -147,6 +148,7 @@ class _Truth:
     aircraft: np.ndarray  # (N,) int64 index into ids
     position: np.ndarray  # (N, 3) m ENU
     on_ground: np.ndarray  # (N,) bool
+    at_field_level: np.ndarray  # (N,) bool, below ground.max_height_m at any speed
 
 
 def score(cfg: Config, alerts: str | Path | Iterable[Mapping | AlertEvent], truth_tlog: str | Path) -> AlertScore:
@@ -206,10 +208,12 @@ def _read_truth(cfg: Config, tlog_path: str | Path) -> _Truth:
     aircraft, second, position, speed = (a[last_of_second] for a in (aircraft, second, position, speed))
     speed = np.where(np.isnan(speed), _speed_from_positions(aircraft, second, position), speed)
     # An unknown speed (a lone report without velocity) counts as airborne, so the pair is judged.
-    on_ground = (speed < cfg.ground.max_speed_ms) & (position[:, 2] < cfg.ground.max_height_m)
+    at_field_level = position[:, 2] < cfg.ground.max_height_m
+    on_ground = (speed < cfg.ground.max_speed_ms) & at_field_level
 
     order = np.lexsort((aircraft, second))
-    return _Truth(ids, index, second[order], aircraft[order], position[order], on_ground[order])
+    return _Truth(ids, index, second[order], aircraft[order], position[order], on_ground[order],
+                  at_field_level[order])
 
 
 def _speed_from_positions(aircraft: np.ndarray, second: np.ndarray, position: np.ndarray) -> np.ndarray:
@@ -223,7 +227,7 @@ def _speed_from_positions(aircraft: np.ndarray, second: np.ndarray, position: np
 
 def _near_pair_seconds(cfg: Config, truth: _Truth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(pair code, second, inside both thresholds) of every pair-second within the false-alert
-    margin and not both on the ground, sorted by (pair code, second).
+    margin and not runway traffic, sorted by (pair code, second).
 
     Pair code: i * len(ids) + j with i < j, the aircraft indices (so ids[i] < ids[j]).
     """
@@ -246,7 +250,7 @@ def _near_pair_seconds(cfg: Config, truth: _Truth) -> tuple[np.ndarray, np.ndarr
         horizontal = np.hypot(gap[:, 0], gap[:, 1])
         vertical = np.abs(gap[:, 2])
         near = ((horizontal < FALSE_ALERT_MARGIN * h_sep) & (vertical < FALSE_ALERT_MARGIN * v_sep)
-                & ~(truth.on_ground[first] & truth.on_ground[second_row]))
+                & ~_runway_traffic(truth, first, second_row))
         first, second_row = first[near], second_row[near]
         codes.append(truth.aircraft[first] * n_ids + truth.aircraft[second_row])
         seconds.append(truth.second[first])
@@ -257,6 +261,13 @@ def _near_pair_seconds(cfg: Config, truth: _Truth) -> tuple[np.ndarray, np.ndarr
     code, second, los = np.concatenate(codes), np.concatenate(seconds), np.concatenate(losing)
     order = np.lexsort((second, code))
     return code[order], second[order], los[order]
+
+
+def _runway_traffic(truth: _Truth, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """The daemon's rule (conflict.ConflictDetector): an aircraft on the ground and one at field
+    level (parked, taxiing, or on a take-off or landing roll) are not an airborne encounter."""
+    return ((truth.on_ground[first] & truth.at_field_level[second])
+            | (truth.at_field_level[first] & truth.on_ground[second]))
 
 
 def _seconds_by_pair(code: np.ndarray, second: np.ndarray) -> dict[int, np.ndarray]:
