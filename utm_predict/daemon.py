@@ -28,13 +28,19 @@ from utm_predict.mavlink.decode import Decoder
 from utm_predict.mavlink.source import open_source
 from utm_predict.metrics import MetricsServer
 from utm_predict.predict.base import PastBatch, Predictor
-from utm_predict.predict.registry import load_predictor
+from utm_predict.predict.cv import ConstantVelocityPredictor
+from utm_predict.predict.domain import GuardedPredictor
+from utm_predict.predict.registry import domain_of, load_predictor
 from utm_predict.rejects import Rejects
 from utm_predict.tracking import TrackTable
 
 log = logging.getLogger("utm_predict.daemon")
 
 STATUS_INTERVAL_S = 10.0
+WIND_MESSAGES = ("WIND", "WIND_COV")
+# A reference point farther than this from the model frame's origin is another
+# airfield: a model trained at KBTP says nothing about its traffic.
+MODEL_AIRFIELD_RADIUS_KM = 10.0
 # A forward jump in message time longer than this skips the missed cycles
 # instead of running each one on stale tracks.
 MAX_CATCH_UP_CYCLES = 5
@@ -60,11 +66,7 @@ class CycleStats:
 def wind_along_model_axes(from_deg: float, speed_ms: float, frame_map: geo.FrameMap) -> np.ndarray:
     """A wind blowing from `from_deg` (true) as the (x, y) components of its velocity along the model axes."""
     toward = np.radians(from_deg + 180.0)
-    enu = np.array([speed_ms * np.sin(toward), speed_ms * np.cos(toward)])
-    # Normalise the affine map's scale away: only the rotation applies to a velocity.
-    vel = frame_map.velocity_to_model(enu)
-    norm = np.linalg.norm(vel)
-    return vel * (speed_ms / norm) if norm > 0 else vel
+    return frame_map.velocity_to_model(np.array([speed_ms * np.sin(toward), speed_ms * np.cos(toward)]))
 
 
 class Daemon:
@@ -72,23 +74,37 @@ class Daemon:
 
     def __init__(self, cfg: Config, predictor: Predictor, sinks: list) -> None:
         self.cfg = cfg
-        self.predictor = predictor
         self.rejects = Rejects()
         self.frame = geo.LocalFrame(cfg.reference.lat, cfg.reference.lon, cfg.reference.elevation_m)
         self.frame_map = geo.FrameMap.between(self.frame, geo.KBTP_RUNWAY_FRAME)
+        self.predictor = GuardedPredictor(*self._usable(predictor))
         self.decoder = Decoder(self.frame, self.rejects)
         self.tracks = TrackTable(cfg.tracking, cfg.ground, self.rejects)
         self.detector = ConflictDetector(cfg.separation, cfg.lookahead_s)
         self.alerts = AlertManager(cfg.alert_levels, cfg.hysteresis, sinks)
         self.wind = wind_along_model_axes(cfg.wind.from_deg, cfg.wind.speed_ms, self.frame_map)
         self.rng = np.random.default_rng(cfg.seed)
-        self.n_samples = cfg.samples if predictor.stochastic else 1
+        self.n_samples = cfg.samples if self.predictor.model.stochastic else 1
         self.next_cycle: float | None = None
         self.now: float | None = None
         self.messages = Counter()
         self.aircraft_seen: set[str] = set()
         self.events = Counter()
         self.cycle_stats = CycleStats()
+        self.predictions = Counter()  # aircraft-cycles predicted, by predictor
+
+    def _usable(self, predictor: Predictor):
+        """The predictor and its trusted domain, or constant velocity where the model cannot apply."""
+        domain = domain_of(predictor.name)
+        if domain is None:
+            return predictor, None
+        off_km = float(np.hypot(*self.frame_map.to_model(np.zeros(3))[:2]))
+        if off_km > MODEL_AIRFIELD_RADIUS_KM:
+            log.warning("the %s model was trained at KBTP and the reference point is %.0f km from it: "
+                        "predicting every aircraft with constant velocity until a model trained here is "
+                        "configured", predictor.name, off_km)
+            return ConstantVelocityPredictor(), None
+        return predictor, domain
 
     def handle(self, time: float, msg) -> None:
         """One message (or None, a heartbeat of the live clock) at message time `time`."""
@@ -98,6 +114,11 @@ class Daemon:
         kind = msg.get_type()
         # Ids missing from the dialect count as one type: corrupt input can carry any of 2^24 of them.
         self.messages["UNKNOWN" if kind.startswith("UNKNOWN_") else kind] += 1
+        if kind in WIND_MESSAGES:
+            wind = self.decoder.wind(msg)
+            if wind is not None:
+                self.wind = self.frame_map.velocity_to_model(wind)
+            return
         obs = self.decoder.decode(msg, time)
         if obs is not None and self.tracks.update(obs):
             self.aircraft_seen.add(obs.aircraft_id)
@@ -125,11 +146,15 @@ class Daemon:
             past_km = self.frame_map.to_model(snapshot.positions)
             wind = np.broadcast_to(self.wind, (len(snapshot.ids), past_km.shape[1], 2))
             batch = PastBatch(past_km, np.ascontiguousarray(wind), np.zeros(len(snapshot.ids), dtype=np.int64))
-            samples_km = self.predictor.predict(batch, self.n_samples, self.rng)
+            samples_km, used = self.predictor.predict(batch, snapshot.complete, self.n_samples, self.rng)
             samples_m = self.frame_map.to_enu(samples_km)
             conflicts = self.detector.detect(snapshot.ids, snapshot.positions[:, -1], samples_m,
                                              snapshot.on_ground, snapshot.at_field_level)
-        events = self.alerts.update(now, conflicts, {i: self.predictor.name for i in snapshot.ids})
+            self.predictions.update(used)
+            predictor_of = dict(zip(snapshot.ids, used))
+        else:
+            predictor_of = {}
+        events = self.alerts.update(now, conflicts, predictor_of)
         for event in events:
             self.events[event.event] += 1
         self.cycle_stats.add(wallclock.perf_counter() - started)
@@ -154,7 +179,9 @@ class Daemon:
             f"rejected: {self.rejects.total}" + "".join(f"\n  {reason}: {n}" for reason, n in sorted(self.rejects.counts.items())),
             f"aircraft tracked: {len(self.aircraft_seen)}",
             f"cycles: {self.cycle_stats.count} (p50 {self.cycle_stats.percentile_ms(50):.1f} ms, "
-            f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms), predictor {self.predictor.name}",
+            f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms), predictor {self.predictor.name}"
+            + (f" (aircraft-cycles: {', '.join(f'{k} {v}' for k, v in self.predictions.most_common())})"
+               if self.predictions else ""),
             f"alerts: raised {self.events['raised']}, updated {self.events['updated']}, cleared {self.events['cleared']}",
         ]
         return "\n".join(lines)

@@ -1,4 +1,10 @@
-"""TrajAir dataset loading: files → 1 Hz runs → scenes → 131-frame windows."""
+"""TrajAir dataset loading: files → 1 Hz runs → scenes → 131-frame windows.
+
+See ../shared/data/trajair/README.md for the data. Files of one subset and
+split are merged by (group, aircraft); a window is 131 gap-free frames of one
+aircraft, and its neighbours are the other windows of the same group and
+start frame. Nothing is cached on disk: a whole split loads in about a second.
+"""
 
 from __future__ import annotations
 
@@ -99,6 +105,12 @@ def read_rows(data_dir: str | Path, subset: str, split: str) -> np.ndarray:
 WINDOW_FRAMES = PAST_STEPS + FUTURE_STEPS  # 131
 
 
+def _no_windows() -> Windows:
+    none = np.zeros(0, dtype=np.int64)
+    return Windows(np.zeros((0, PAST_STEPS, 3)), np.zeros((0, FUTURE_STEPS, 3)), np.zeros((0, PAST_STEPS, 2)),
+                   none, none, none)
+
+
 def windows_from_rows(rows: np.ndarray, stride: int = 10) -> Windows:
     """Cut every complete 131-frame window out of rows as `read_rows` returns them.
 
@@ -113,10 +125,8 @@ def windows_from_rows(rows: np.ndarray, stride: int = 10) -> Windows:
     """
     if stride < 1:
         raise ValueError("stride must be at least 1")
-    empty = Windows(np.zeros((0, PAST_STEPS, 3)), np.zeros((0, FUTURE_STEPS, 3)), np.zeros((0, PAST_STEPS, 2)),
-                    np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
     if len(rows) == 0:
-        return empty
+        return _no_windows()
     group, frame, aircraft = rows[:, 0], rows[:, 1].astype(np.int64), rows[:, 2].astype(np.int64)
 
     # A run is a maximal stretch of one aircraft's rows at 1 Hz; rows are sorted
@@ -133,7 +143,7 @@ def windows_from_rows(rows: np.ndarray, stride: int = 10) -> Windows:
     on_stride = (frame - group_first_frame[group_index]) % stride == 0
     first_rows = np.flatnonzero(on_stride & (rows_left_in_run >= WINDOW_FRAMES))
     if len(first_rows) == 0:
-        return empty
+        return _no_windows()
 
     # Neighbours: windows of the same group and start frame form one scene.
     order = np.lexsort((aircraft[first_rows], frame[first_rows], group_index[first_rows]))

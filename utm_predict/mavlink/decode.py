@@ -26,6 +26,7 @@ MAX_SPEED_MS = 400.0
 MIN_ALTITUDE_M = -1000.0
 MAX_ALTITUDE_M = 20000.0
 MAX_ICAO_ADDRESS = 0xFFFFFF
+MAX_WIND_MS = 100.0
 
 DEGE7 = 1e-7
 MM = 1e-3
@@ -82,6 +83,22 @@ class Decoder:
         else:
             self.ignored[kind] += 1
         return None
+
+    def wind(self, msg) -> np.ndarray | None:
+        """WIND or WIND_COV → (east, north) m/s velocity of the air mass, or None (counted) when unusable.
+
+        WIND (ArduPilot) gives the direction the wind comes from; WIND_COV gives
+        the air's velocity in NED, the direction it blows to.
+        """
+        if msg.get_type() == "WIND":
+            toward = math.radians(msg.direction + 180.0)
+            east, north = msg.speed * math.sin(toward), msg.speed * math.cos(toward)
+        else:
+            east, north = msg.wind_y, msg.wind_x
+        if not (math.isfinite(east) and math.isfinite(north)) or math.hypot(east, north) > MAX_WIND_MS:
+            self.rejects.add("wind_out_of_range", f"{msg.get_type()}: ({east}, {north}) m/s")
+            return None
+        return np.array([east, north])
 
     def _adsb_vehicle(self, msg, time: float) -> Observation | None:
         flags = msg.flags

@@ -14,6 +14,7 @@ from pathlib import Path
 from utm_predict.predict.base import Predictor
 from utm_predict.predict.checkpoint import CheckpointError
 from utm_predict.predict.cv import ConstantVelocityPredictor
+from utm_predict.predict.domain import TRAJAIR_KBTP, ModelDomain
 
 
 def shipped_checkpoint(filename: str) -> Path:
@@ -74,3 +75,8 @@ def load_predictor(name: str, checkpoint: str | Path | None = None) -> Predictor
     except KeyError:
         raise ValueError(f"unknown predictor {name!r}; expected one of {', '.join(LOADERS)}") from None
     return loader(checkpoint)
+
+
+def domain_of(name: str) -> ModelDomain | None:
+    """Where the named predictor was trained: every model here learnt KBTP from TrajAir."""
+    return None if name == "cv" else TRAJAIR_KBTP

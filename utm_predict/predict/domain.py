@@ -1,0 +1,73 @@
+"""Where a trained model may be trusted, and the constant-velocity fallback outside it.
+
+A model trained on TrajAir knows KBTP traffic within about 5 km of the field
+and below 6,000 ft; anywhere else, or without the 11 s of gap-free history it
+was trained on, its output is an extrapolation nobody measured. Those
+aircraft are predicted by constant velocity instead, and each alert names
+the predictor that produced it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor
+from utm_predict.predict.cv import ConstantVelocityPredictor
+
+FEET = 0.3048
+
+
+@dataclass(frozen=True)
+class ModelDomain:
+    """A cylinder in the model frame (km): radius around the frame origin and an altitude ceiling."""
+
+    radius_km: float
+    ceiling_km: float
+
+    def contains(self, past_km: np.ndarray) -> np.ndarray:
+        """(A, T, 3) km pasts → (A,) bool, True when every past point lies inside."""
+        horizontal = np.hypot(past_km[..., 0], past_km[..., 1])
+        inside = (horizontal <= self.radius_km) & (past_km[..., 2] > 0.0) & (past_km[..., 2] <= self.ceiling_km)
+        return inside.all(axis=-1)
+
+
+# TrajAir kept traffic within 5 km of KBTP and below 6,000 ft MSL (shared/data/trajair README);
+# measured from the runway 08 threshold the farthest training point is 5.87 km away.
+TRAJAIR_KBTP = ModelDomain(radius_km=5.9, ceiling_km=6000 * FEET / 1000)
+
+
+class GuardedPredictor:
+    """A trained model inside its domain, constant velocity for everything else."""
+
+    def __init__(self, model: Predictor, domain: ModelDomain | None) -> None:
+        self.model = model
+        self.domain = domain
+        self.fallback = model if domain is None else ConstantVelocityPredictor()
+
+    @property
+    def name(self) -> str:
+        return self.model.name
+
+    def predict(self, batch: PastBatch, complete: np.ndarray, n_samples: int,
+                rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
+        """Samples (A, n_samples, 120, 3) km and the name of the predictor used for each aircraft.
+
+        `complete` marks the aircraft whose 11 s history is real and gap-free.
+        """
+        a = len(batch)
+        if self.domain is None:
+            return self.model.predict(batch, n_samples, rng), [self.model.name] * a
+        trusted = np.asarray(complete, bool) & self.domain.contains(batch.positions)
+        samples = np.empty((a, n_samples, FUTURE_STEPS, 3))
+        if trusted.any():
+            samples[trusted] = self.model.predict(_rows(batch, trusted), n_samples, rng)
+        if not trusted.all():
+            # Deterministic: one straight line serves every sample.
+            samples[~trusted] = self.fallback.predict(_rows(batch, ~trusted), 1, rng)
+        return samples, [self.model.name if t else self.fallback.name for t in trusted]
+
+
+def _rows(batch: PastBatch, mask: np.ndarray) -> PastBatch:
+    return PastBatch(batch.positions[mask], batch.wind[mask], batch.scene[mask])
