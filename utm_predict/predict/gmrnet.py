@@ -29,7 +29,7 @@ from utm_predict.predict.guide import GuideConfig, GuideNet
 from utm_predict.predict.mixture import EMReport, GaussianMixture, LinearBasis, fit_gaussian_mixture
 
 PAST_FEATURES = PAST_STEPS * 3
-GUIDE_SOURCES = ("prior", "mean", "posterior")
+GUIDE_SOURCES = ("prior", "mean", "posterior", "posterior_sample")
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,8 @@ class GMRNetSettings:
     reg_covar: float = 1e-4  # km² (or km² per PCA coefficient) on each covariance diagonal
     basis: int | None = 24  # PCA coefficients for the future; None fits all 360 values
     # Which guide the mixture is fitted with: a prior draw as at test time, the
-    # z = 0 decode, or the decode of the posterior mean given the true future.
+    # z = 0 decode, or the decode of the posterior's mean or of a posterior draw
+    # given the true future.
     guide_source: str = "prior"
     guide_draws: int = 1  # prior guides per training window (each one a mixture training vector)
     max_iter: int = 100
@@ -204,7 +205,8 @@ class GMRNetPredictor:
             elif source == "mean":
                 guide = net.sample(past, wind, scene, 1, z=torch.zeros(len(windows), 1, net.config.latent_dim))
             else:
-                guide = net.posterior_mean(past, wind, scene, _tensor(windows.future))[:, None]
+                generator = torch.Generator().manual_seed(seed) if source == "posterior_sample" else None
+                guide = net.reconstruct(past, wind, scene, _tensor(windows.future), generator)[:, None]
         return guide.double().numpy()
 
     @classmethod

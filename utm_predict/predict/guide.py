@@ -200,8 +200,12 @@ class GuideNet(nn.Module):
     def decode(self, context: torch.Tensor, past: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """context (N, C), past (N, 11, 3), z (N, ..., latent) → (N, ..., output_steps, 3) km."""
         extra = z.shape[1:-1]
-        context = context.view(context.shape[0], *(1,) * len(extra), -1).expand(*z.shape[:-1], -1)
-        raw = self.decoder(torch.cat([context, z], dim=-1))
+        # The first layer on [context, z] split in two: the context half once per aircraft, not per sample.
+        first = self.decoder[0]
+        n_context = context.shape[1]
+        from_context = nn.functional.linear(context, first.weight[:, :n_context], first.bias)
+        from_z = nn.functional.linear(z, first.weight[:, n_context:])
+        raw = self.decoder[1:](from_context.view(context.shape[0], *(1,) * len(extra), -1) + from_z)
         accelerations = raw.view(*z.shape[:-1], self.config.output_steps, 3) * self.acceleration_scale
         view = (past.shape[0], *(1,) * len(extra), 3)
         previous = past[:, -1 - self.config.step_s].view(view)
@@ -227,8 +231,11 @@ class GuideNet(nn.Module):
             z = torch.randn(past.shape[0], n_samples, self.config.latent_dim, generator=generator)
         return self.decode(context, past, z)
 
-    def posterior_mean(self, past, wind, scene, future) -> torch.Tensor:
-        """The reconstruction from the posterior mean of z given the true future: (N, output_steps, 3)."""
+    def reconstruct(self, past, wind, scene, future, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Decode z from the posterior given the true future: (N, output_steps, 3). Its mean
+        without a generator, a draw with one."""
         context = self.context(past, wind, scene)
-        mean, _ = self.encode(context, past, self.target(future))
+        mean, log_var = self.encode(context, past, self.target(future))
+        if generator is not None:
+            mean = mean + torch.randn(mean.shape, generator=generator) * torch.exp(0.5 * log_var)
         return self.decode(context, past, mean)
