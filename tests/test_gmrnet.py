@@ -106,7 +106,7 @@ def test_scene_batches_keep_scenes_whole(windows):
 
 
 def test_held_out_split_is_by_scene(windows):
-    train, held = split_by_scene(windows, 0.3, seed=0, block_scenes=2)
+    train, held = split_by_scene(windows, 0.3, seed=0, bin_s=600)
     assert len(train) and len(held)
     assert not set(windows.scene[train]) & set(windows.scene[held])
 

@@ -22,6 +22,7 @@ from utm_predict.predict.guide import GuideConfig, GuideNet
 log = logging.getLogger(__name__)
 
 VALIDATION_SAMPLES = 5  # the benchmark's best-of-N
+SECONDS_PER_DAY = 86400
 
 
 @dataclass(frozen=True)
@@ -62,15 +63,17 @@ class WindowTensors:
         return self.past.shape[0]
 
 
-def split_by_scene(windows: Windows, held_out: float, seed: int, block_scenes: int = 100) -> tuple[np.ndarray, np.ndarray]:
-    """(train, held-out) window indices. Scenes are ordered in time within a
-    file group, and neighbouring scenes share most of their frames, so whole
-    blocks of consecutive scenes are held out rather than single scenes."""
-    block = windows.scene // block_scenes
-    blocks = np.unique(block)
-    rng = np.random.default_rng(seed)
-    chosen = rng.choice(blocks, size=max(1, round(held_out * len(blocks))), replace=False)
-    is_held = np.isin(block, chosen)
+def split_by_scene(windows: Windows, held_out: float, seed: int, bin_s: int = 1200) -> tuple[np.ndarray, np.ndarray]:
+    """(train, held-out) window indices: every scene whose start frame falls in
+    one of the randomly chosen time-of-day bins is held out, on every day.
+
+    A bin is long against the 131 s window, so few held-out windows share
+    frames with training ones; a scene has one start frame, so scenes stay
+    whole; and the split does not depend on the window stride.
+    """
+    bins = -(-SECONDS_PER_DAY // bin_s)  # frames count seconds from the start of a day
+    chosen = np.random.default_rng(seed).choice(bins, size=max(1, round(held_out * bins)), replace=False)
+    is_held = np.isin(windows.start_frame // bin_s, chosen)
     return np.flatnonzero(~is_held), np.flatnonzero(is_held)
 
 
