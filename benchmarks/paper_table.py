@@ -53,6 +53,20 @@ def load_for_subset(name: str, subset: str, checkpoint_dir: Path):
         return None
 
 
+def batch_seconds_per_step(predictor, windows, aircraft: int = 100, samples: int = 5, repeats: int = 5) -> float:
+    """Best-of-`repeats` wall time of one predict() on `aircraft` windows × `samples`, per aircraft-step."""
+    import time
+
+    batch = windows.batch(slice(0, aircraft))
+    rng = np.random.default_rng(0)
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        predictor.predict(batch, samples, rng)
+        times.append(time.perf_counter() - started)
+    return min(times) / (len(batch) * 120)
+
+
 def cell(figures: evaluation.Figures, which: str) -> str:
     one_hz = figures.output_steps == 120
     mean = getattr(figures, f"{which}_1hz" if one_hz else f"{which}_10s")
@@ -61,15 +75,17 @@ def cell(figures: evaluation.Figures, which: str) -> str:
 
 
 def markdown(results: dict[str, dict[str, evaluation.Figures]], sources: dict[str, dict[str, str]],
-             windows: dict[str, int], args) -> str:
-    head = "| predictor | " + " | ".join(f"{s} ADE | {s} FDE" for s in SUBSETS) + " | s/step |"
-    rule = "|---|" + "---|---|" * len(SUBSETS) + "---|"
+             windows: dict[str, int], batch_timing: dict[str, float], args) -> str:
+    head = "| predictor | " + " | ".join(f"{s} ADE | {s} FDE" for s in SUBSETS) + " | s/step | s/step, 100×5 |"
+    rule = "|---|" + "---|---|" * len(SUBSETS) + "---|---|"
     lines = [
         "# TrajAir test subsets: ADE / FDE (km)",
         "",
         f"Best of {args.samples} samples, mean ± std over windows; {evaluation.STRIDE_NOTE.format(stride=args.stride)} "
         f"({', '.join(f'{s}: {windows[s]}' for s in SUBSETS)}). 1 Hz grid (t+1 … t+120 s) unless marked ¹ "
-        "(10 s grid, a 12-point predictor). s/step: predict() wall time / (windows × 120), this machine. "
+        "(10 s grid, a 12-point predictor). s/step: predict() wall time / (windows × 120) over the whole "
+        "evaluation; s/step, 100×5: one predict() call on 100 aircraft × 5 samples (best of 5 calls, 7days1), "
+        "per aircraft-step; both on this machine. "
         "Data: TrajAir (Patrikar et al., ICRA 2022).",
         "",
         "## Measured here",
@@ -81,7 +97,8 @@ def markdown(results: dict[str, dict[str, evaluation.Figures]], sources: dict[st
         cells = [f"{cell(per_subset[s], 'ade')} | {cell(per_subset[s], 'fde')}" if s in per_subset else "— | —"
                  for s in SUBSETS]
         step = np.mean([f.seconds_per_step for f in per_subset.values()])
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {step:.1e} |")
+        timing = f"{batch_timing[name]:.1e}" if name in batch_timing else "—"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {step:.1e} | {timing} |")
     lines += ["", "Checkpoints: " + "; ".join(f"{n}: " + ", ".join(f"{s} {src}" for s, src in srcs.items())
                                             for n, srcs in sources.items()), ""]
     lines += ["## Published (quoted in DESIGN.md)", "",
@@ -124,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, dict[str, evaluation.Figures]] = {}
     sources: dict[str, dict[str, str]] = {}
     windows: dict[str, int] = {}
+    batch_timing: dict[str, float] = {}
     for subset in SUBSETS:
         test = load_windows(args.data, subset, "test", args.stride)
         windows[subset] = len(test)
@@ -135,13 +153,15 @@ def main(argv: list[str] | None = None) -> int:
             predictor, source = loaded
             figures = evaluation.evaluate(predictor, test, args.samples, np.random.default_rng(args.seed))
             results.setdefault(name, {})[subset] = figures
+            if subset == SUBSETS[0]:
+                batch_timing[name] = batch_seconds_per_step(predictor, test, samples=args.samples)
             sources.setdefault(name, {})[subset] = source
             print(f"{name:<10} {subset}: ADE {cell(figures, 'ade')}  FDE {cell(figures, 'fde')}", flush=True)
 
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "paper_table.md").write_text(markdown(results, sources, windows, args))
+    (args.out / "paper_table.md").write_text(markdown(results, sources, windows, batch_timing, args))
     record = {"stride": args.stride, "samples": args.samples, "seed": args.seed, "windows": windows,
-              "checkpoints": sources,
+              "checkpoints": sources, "seconds_per_step_100x5": batch_timing,
               "results": {n: {s: asdict(f) for s, f in per.items()} for n, per in results.items()}}
     (args.out / "paper_table.json").write_text(json.dumps(record, indent=2) + "\n")
     plot(results, args.out / "paper_horizon.png", args.samples)

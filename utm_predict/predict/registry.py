@@ -47,8 +47,15 @@ def _load_gmr(checkpoint: str | Path | None) -> Predictor:
 def _load_network(name: str) -> Callable[[str | Path | None], Predictor]:
     """GMR-net and both TrajAirNet baselines live in one checkpoint (gmrnet.pt)."""
     def load(checkpoint: str | Path | None) -> Predictor:
+        import torch
+
         from utm_predict.predict import checkpoint as ckpt
         from utm_predict.predict.gmrnet import load_gmrnet, load_trajair
+
+        # Prediction batches are small: one intra-op thread is as fast alone and far faster when
+        # the cores are busy (100 aircraft x 5 samples on this 2-core machine under load:
+        # 28 ms with one thread, 890 ms with two spinning against other work).
+        torch.set_num_threads(1)
 
         stored = ckpt.load(_checkpoint_path("gmrnet", checkpoint, "gmrnet.pt"), kind="gmrnet")
         return load_gmrnet(stored) if name == "gmrnet" else load_trajair(stored, name)
