@@ -1,6 +1,6 @@
 """TrajAir dataset loading: files → 1 Hz runs → scenes → 131-frame windows.
 
-See ../shared/data/trajair/README.md for the data. Files of one subset and
+The format is that of the TrajAir dataset (see README). Files of one subset and
 split are merged by (group, aircraft); a window is 131 gap-free frames of one
 aircraft, and its neighbours are the other windows of the same group and
 start frame. Nothing is cached on disk: a whole split loads in about a second.

@@ -15,7 +15,8 @@ import numpy as np
 from utm_predict.data.trajair import Windows
 from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict.base import FUTURE_STEPS, PAST_STEPS, PastBatch
-from utm_predict.predict.mixture import EMReport, GaussianMixture, LinearBasis, fit_gaussian_mixture
+from utm_predict.predict.mixture import (EMReport, GaussianMixture, LinearBasis, fit_gaussian_mixture,
+                                         mixture_arrays, mixture_from_arrays)
 
 PAST_FEATURES = PAST_STEPS * 3
 FUTURE_VALUES = FUTURE_STEPS * 3
@@ -100,11 +101,7 @@ class GMRPredictor:
         return y.reshape(-1, FUTURE_STEPS, 3) + batch.positions[:, -1:, :]
 
     def to_checkpoint(self) -> ckpt.Checkpoint:
-        arrays = {"weights": self.mixture.weights, "means": self.mixture.means,
-                  "covariances": self.mixture.covariances}
-        if self.basis is not None:
-            arrays |= {"basis_mean": self.basis.mean, "basis_components": self.basis.components,
-                       "basis_explained": self.basis.explained}
+        arrays = mixture_arrays(self.mixture, self.basis)
         return ckpt.Checkpoint("gmr", asdict(self.settings), self.data, self.seed, arrays)
 
     @classmethod
@@ -115,12 +112,7 @@ class GMRPredictor:
             settings = GMRSettings(**checkpoint.settings)
         except TypeError as exc:
             raise ckpt.CheckpointError(f"gmr checkpoint settings do not match this build: {exc}") from None
-        mixture = GaussianMixture(checkpoint.array("weights"), checkpoint.array("means"),
-                                  checkpoint.array("covariances"))
-        basis = None
-        if settings.basis is not None:
-            basis = LinearBasis(checkpoint.array("basis_mean"), checkpoint.array("basis_components"),
-                                checkpoint.array("basis_explained"))
+        mixture, basis = mixture_from_arrays(checkpoint.array, settings.basis is not None)
         return cls(mixture, basis, settings, checkpoint.data, checkpoint.seed)
 
     def save(self, path) -> None:

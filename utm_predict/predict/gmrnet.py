@@ -26,7 +26,8 @@ from utm_predict.data.trajair import Windows
 from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict.base import FUTURE_STEPS, PAST_STEPS, PastBatch
 from utm_predict.predict.guide import GuideConfig, GuideNet
-from utm_predict.predict.mixture import EMReport, GaussianMixture, LinearBasis, fit_gaussian_mixture
+from utm_predict.predict.mixture import (EMReport, GaussianMixture, LinearBasis, fit_gaussian_mixture,
+                                         mixture_arrays, mixture_from_arrays)
 
 PAST_FEATURES = PAST_STEPS * 3
 GUIDE_SOURCES = ("prior", "mean", "posterior", "posterior_sample")
@@ -225,11 +226,7 @@ class GMRNetPredictor:
         return cls(net, mixture, basis, settings, data, seed), report
 
     def to_checkpoint(self, trajair1: GuideNet | None = None, figures: dict | None = None) -> ckpt.Checkpoint:
-        arrays = {"weights": self.mixture.weights, "means": self.mixture.means,
-                  "covariances": self.mixture.covariances}
-        if self.basis is not None:
-            arrays |= {"basis_mean": self.basis.mean, "basis_components": self.basis.components,
-                       "basis_explained": self.basis.explained}
+        arrays = mixture_arrays(self.mixture, self.basis)
         settings = dict(asdict(self.settings), guide_config=_config_dict(self.net.config))
         state = {"guide": self.net.state_dict()}
         if trajair1 is not None:
@@ -247,12 +244,7 @@ class GMRNetPredictor:
             fit_settings = GMRNetSettings(**settings)
         except TypeError as exc:
             raise ckpt.CheckpointError(f"gmrnet checkpoint settings do not match this build: {exc}") from None
-        mixture = GaussianMixture(checkpoint.array("weights"), checkpoint.array("means"),
-                                  checkpoint.array("covariances"))
-        basis = None
-        if fit_settings.basis is not None:
-            basis = LinearBasis(checkpoint.array("basis_mean"), checkpoint.array("basis_components"),
-                                checkpoint.array("basis_explained"))
+        mixture, basis = mixture_from_arrays(checkpoint.array, fit_settings.basis is not None)
         return cls(net, mixture, basis, fit_settings, checkpoint.data, checkpoint.seed)
 
 

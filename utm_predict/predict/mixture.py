@@ -24,6 +24,8 @@ future points × 3) by a few PCA coefficients.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import logging
 import math
 import time
@@ -203,6 +205,24 @@ class LinearBasis:
 
     def decode(self, coefficients: np.ndarray) -> np.ndarray:
         return coefficients @ self.components + self.mean
+
+
+def mixture_arrays(mixture: GaussianMixture, basis: LinearBasis | None) -> dict[str, np.ndarray]:
+    """The named arrays a checkpoint stores for a mixture and its optional basis."""
+    arrays = {"weights": mixture.weights, "means": mixture.means, "covariances": mixture.covariances}
+    if basis is not None:
+        arrays |= {"basis_mean": basis.mean, "basis_components": basis.components,
+                   "basis_explained": basis.explained}
+    return arrays
+
+
+def mixture_from_arrays(array: Callable[[str], np.ndarray], with_basis: bool) -> tuple[GaussianMixture, LinearBasis | None]:
+    """The inverse of `mixture_arrays`; `array(name)` reads one stored array."""
+    mixture = GaussianMixture(array("weights"), array("means"), array("covariances"))
+    basis = None
+    if with_basis:
+        basis = LinearBasis(array("basis_mean"), array("basis_components"), array("basis_explained"))
+    return mixture, basis
 
 
 @dataclass(frozen=True)
