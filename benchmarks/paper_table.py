@@ -2,12 +2,13 @@
 
     python benchmarks/paper_table.py [--data DIR] [--checkpoints DIR] [--out DIR]
 
-For each predictor in the registry and each subset it takes
-CHECKPOINTS/{predictor}_{subset}.pt when that file exists (fitted on that
-subset's train split, as in the paper), else the predictor's shipped model;
-a predictor with neither is skipped. Per-subset gmr checkpoints:
+Each predictor in the registry gets a row for its shipped model, and another
+for CHECKPOINTS/{predictor}_{subset}.pt where those exist (one fitted on each
+subset's train split, as in the paper); a predictor with neither is skipped.
+The per-subset gmr checkpoints come from
 
-    utm-predict train --predictor gmr --data DIR --subsets 7days1 --out benchmarks/checkpoints/gmr_7days1.pt
+    utm-predict train --predictor gmr --data DIR --subsets 7days1 \
+        --out benchmarks/checkpoints/gmr_7days1.pt --option components=50
 
 Writes OUT/paper_table.md (rows predictors, columns 7days1-4, ADE and FDE in
 km, mean ± std over windows, best of 5, with published figures alongside),
@@ -37,18 +38,24 @@ PUBLISHED = {
     "GMR-net (Xiang & Chen)": ([0.72, 0.87, 0.92, 0.80], [1.26, 1.55, 1.69, 1.45]),
     "GMR (Xiang & Chen)": ([1.77, 1.50, 1.24, 1.45], [None] * 4),
     "TrajAir10 (Xiang & Chen)": ([0.74, 0.87, 0.89, 0.93], [1.51, 1.78, 1.76, 1.94]),
-    "cv (DESIGN.md)": ([1.64, 1.75, 1.79, 1.72], [4.07, 4.28, 4.34, 4.20]),
-    "gmr 30 components (DESIGN.md)": ([0.49, 0.53, 0.59, 0.52], [1.07, 1.12, 1.25, 1.16]),
+    "cv, last-step velocity (DESIGN.md; these are its stride-1 figures)": ([1.64, 1.75, 1.79, 1.72], [4.07, 4.28, 4.34, 4.20]),
+    "gmr, 30 components, all 360 future values (DESIGN.md)": ([0.49, 0.53, 0.59, 0.52], [1.07, 1.12, 1.25, 1.16]),
 }
 
 
-def load_for_subset(name: str, subset: str, checkpoint_dir: Path):
-    """(predictor, checkpoint label) or None when there is no model for it."""
-    own = checkpoint_dir / f"{name}_{subset}.pt"
+def candidates(checkpoint_dir: Path) -> list[tuple[str, str, Path | None]]:
+    """(row label, predictor name, per-subset checkpoint pattern or None for the shipped model)."""
+    rows = []
+    for name in registry.names():
+        if any((checkpoint_dir / f"{name}_{s}.pt").is_file() for s in SUBSETS):
+            rows.append((f"{name} (per-subset fit)", name, checkpoint_dir / f"{name}_{{subset}}.pt"))
+        rows.append((name if name == "cv" else f"{name} (shipped)", name, None))
+    return rows
+
+
+def try_load(name: str, path: Path | None):
     try:
-        if own.is_file():
-            return registry.load_predictor(name, own), str(own.relative_to(REPO) if own.is_relative_to(REPO) else own)
-        return registry.load_predictor(name), "shipped" if name != "cv" else "—"
+        return registry.load_predictor(name, path)
     except (CheckpointError, FileNotFoundError):
         return None
 
@@ -142,21 +149,27 @@ def main(argv: list[str] | None = None) -> int:
     sources: dict[str, dict[str, str]] = {}
     windows: dict[str, int] = {}
     batch_timing: dict[str, float] = {}
+    rows = candidates(args.checkpoints)
+    shipped = {name: try_load(name, None) for _, name, pattern in rows if pattern is None}
+    for label, name, pattern in rows:
+        if pattern is None and shipped[name] is None:
+            print(f"{label}: no shipped model, skipped")
     for subset in SUBSETS:
         test = load_windows(args.data, subset, "test", args.stride)
         windows[subset] = len(test)
-        for name in registry.names():
-            loaded = load_for_subset(name, subset, args.checkpoints)
-            if loaded is None:
-                print(f"{name} {subset}: no checkpoint, skipped")
+        for label, name, pattern in rows:
+            path = Path(str(pattern).format(subset=subset)) if pattern is not None else None
+            predictor = shipped[name] if path is None else try_load(name, path) if path.is_file() else None
+            if predictor is None:
                 continue
-            predictor, source = loaded
             figures = evaluation.evaluate(predictor, test, args.samples, np.random.default_rng(args.seed))
-            results.setdefault(name, {})[subset] = figures
+            figures.predictor = label
+            results.setdefault(label, {})[subset] = figures
+            sources.setdefault(label, {})[subset] = (str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
+                                                     if path else "—" if name == "cv" else "shipped")
             if subset == SUBSETS[0]:
-                batch_timing[name] = batch_seconds_per_step(predictor, test, samples=args.samples)
-            sources.setdefault(name, {})[subset] = source
-            print(f"{name:<10} {subset}: ADE {cell(figures, 'ade')}  FDE {cell(figures, 'fde')}", flush=True)
+                batch_timing[label] = batch_seconds_per_step(predictor, test, samples=args.samples)
+            print(f"{label:<26} {subset}: ADE {cell(figures, 'ade')}  FDE {cell(figures, 'fde')}", flush=True)
 
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "paper_table.md").write_text(markdown(results, sources, windows, batch_timing, args))

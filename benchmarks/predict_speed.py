@@ -50,7 +50,9 @@ def main() -> None:
             predictor.predict(batch, args.samples, rng)
             times.append(time.perf_counter() - started)
         median = float(np.median(times))
-        mark = "" if name != "gmrnet" else ("  (within the 50 ms budget)" if median < BUDGET_S else "  OVER the 50 ms budget")
+        mark = ""
+        if name == "gmrnet":
+            mark = "  (within the 50 ms budget)" if median < BUDGET_S else "  OVER the 50 ms budget"
         print(f"{name:<10} {1e3 * median:7.2f} ms  (min {1e3 * min(times):.2f}, max {1e3 * max(times):.2f}){mark}")
 
 

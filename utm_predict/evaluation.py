@@ -19,7 +19,6 @@ an aircraft's neighbours sees all of them.
 from __future__ import annotations
 
 import json
-import logging
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,8 +28,6 @@ from tqdm.auto import tqdm
 
 from utm_predict.data.trajair import Windows, load_windows
 from utm_predict.predict.base import FUTURE_STEPS, Predictor
-
-log = logging.getLogger(__name__)
 
 TEN_SECOND_POINTS = np.arange(9, FUTURE_STEPS, 10)  # indices of t+10 … t+120 s
 BATCH_WINDOWS = 1024
@@ -192,7 +189,8 @@ def run(data_dir: str, subset: str, split: str, predictors: list[str], checkpoin
 
     if len(checkpoints) > len(predictors):
         raise ValueError("more --checkpoint than --predictor")
-    paths = list(checkpoints) + [None] * (len(predictors) - len(checkpoints))
+    # An empty --checkpoint keeps a predictor's place in the list and takes its shipped model.
+    paths = [c or None for c in checkpoints] + [None] * (len(predictors) - len(checkpoints))
     loaded = [load_predictor(name, checkpoint=path) for name, path in zip(predictors, paths)]
     windows = load_windows(data_dir, subset, split, stride)
     if len(windows) == 0:
