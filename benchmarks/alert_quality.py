@@ -1,24 +1,37 @@
-"""Alert quality on real traffic: the four TrajAir test splits replayed through the daemon.
+"""Alert quality on real traffic: TrajAir splits replayed through the daemon.
 
-For each split and predictor, the split is converted to an ADSB_VEHICLE tlog,
-replayed on its message time, and its alerts scored against the recorded
-positions (detection rate, lead time, false alerts per flight-hour), with the
-default thresholds and with 1 nmi / 500 ft. Prints figures and writes
-benchmarks/results/alert_quality.md; it does not pass or fail.
+Each split is converted to an ADSB_VEHICLE tlog and replayed on its message
+time once per predictor. Every combination of thresholds (the default
+2000 ft / 250 ft and 1 nmi / 500 ft), probability cut-off and clear delay
+alerts on the same predictions of that one replay, and each is scored
+against the recorded positions: detection rate, lead time, false alerts per
+flight-hour. Prints the figures and writes a markdown and a JSON file; it
+does not pass or fail.
 
     python benchmarks/alert_quality.py [--data ../shared/data/trajair] [--predictors cv,gmrnet]
+    # tuning the cut-off and clear delay, on the train splits only:
+    python benchmarks/alert_quality.py --split train --cutoffs 0.2,0.4,0.6,0.8 --clear-after 5,10,20 \
+        --horizons 60,90,120
+
+A cut-off sets the first alert level's minimum probability and a horizon
+its maximum time to loss of separation (the later levels' are held to at
+least that probability and at most that time).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import math
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from utm_predict import alert_quality, config
-from utm_predict.alerts import JsonlSink
 from utm_predict.daemon import Daemon
 from utm_predict.data.trajair import SUBSETS
 from utm_predict.mavlink.source import open_source
@@ -27,64 +40,143 @@ from utm_predict.predict.registry import load_predictor
 
 ROOT = Path(__file__).resolve().parents[1]
 THRESHOLDS = {
-    "2000 ft / 250 ft": [],
-    "1 nmi / 500 ft": ["separation.horizontal_m=1852", "separation.vertical_m=152.4"],
+    "2000 ft / 250 ft": config.Separation(horizontal_m=609.6, vertical_m=76.2),
+    "1 nmi / 500 ft": config.Separation(horizontal_m=1852.0, vertical_m=152.4),
 }
 
 
-def replay(cfg: config.Config, tlog: Path, alerts_path: Path) -> tuple[float, int]:
-    """Replay `tlog` with `cfg`; (wall seconds, alert events)."""
-    sink = JsonlSink(str(alerts_path))
-    daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[sink])
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    thresholds: str
+    cutoff: float
+    clear_after_s: float
+    horizon_s: float
+
+    def apply(self, cfg: config.Config) -> config.Config:
+        levels = tuple(dataclasses.replace(level, min_probability=max(level.min_probability, self.cutoff),
+                                           max_time_to_los_s=min(level.max_time_to_los_s, self.horizon_s))
+                       for level in cfg.alert_levels)
+        levels = (dataclasses.replace(levels[0], min_probability=self.cutoff, max_time_to_los_s=self.horizon_s),
+                  *levels[1:])
+        return dataclasses.replace(cfg, separation=THRESHOLDS[self.thresholds], alert_levels=levels,
+                                   hysteresis=dataclasses.replace(cfg.hysteresis, clear_after_s=self.clear_after_s))
+
+
+class Collected:
+    """A sink that keeps the events in memory, for scoring."""
+
+    def __init__(self) -> None:
+        self.events = []
+
+    def emit(self, event) -> None:
+        self.events.append(event)
+
+    def close(self) -> None:
+        """Nothing to flush."""
+
+
+def replay(cfg: config.Config, variants: list[Variant], tlog: Path) -> tuple[float, list[list]]:
+    """Replay `tlog` once with `cfg`'s predictor; (wall seconds, the events of each variant)."""
+    sinks = [Collected() for _ in variants]
+    daemon = Daemon(variants[0].apply(cfg), load_predictor(cfg.predictor, cfg.checkpoint), sinks=[sinks[0]])
+    for variant, sink in zip(variants[1:], sinks[1:]):
+        daemon.add_alert_settings(variant.apply(cfg), [sink])
     started = time.perf_counter()
     with open_source(str(tlog), daemon.rejects) as source:
         for t, msg in source:
             daemon.handle(t, msg)
     daemon.finish()
-    return time.perf_counter() - started, sum(daemon.events.values())
+    return time.perf_counter() - started, [s.events for s in sinks]
+
+
+def pooled(scores: list[alert_quality.AlertScore]) -> dict:
+    """Figures over several splits: counts summed, lead-time percentiles over all detected episodes."""
+    lead = np.concatenate([s.lead_times_s for s in scores]) if scores else np.zeros(0)
+    episodes = sum(len(s.episodes) for s in scores)
+    detected = sum(s.detected for s in scores)
+    hours = sum(s.flight_hours for s in scores)
+    false = sum(s.false_alerts for s in scores)
+    return {"episodes": episodes, "detected": detected,
+            "detection_rate": detected / episodes if episodes else math.nan,
+            "lead_time_median_s": float(np.median(lead)) if len(lead) else math.nan,
+            "lead_time_p10_s": float(np.percentile(lead, 10)) if len(lead) else math.nan,
+            "alerts_raised": sum(len(s.alerts) for s in scores), "false_alerts": false,
+            "flight_hours": hours, "false_alerts_per_flight_hour": false / hours if hours else math.nan}
+
+
+def row(subset: str, variant: Variant, predictor: str, f: dict) -> str:
+    return (f"| {subset} | {variant.thresholds} | {predictor} | {variant.cutoff:g} | {variant.clear_after_s:g} | "
+            f"{variant.horizon_s:g} | "
+            f"{f['episodes']} | {f['detected']} ({f['detection_rate']:.1%}) | {f['lead_time_median_s']:.1f} | "
+            f"{f['lead_time_p10_s']:.1f} | {f['alerts_raised']} | {f['false_alerts']} | "
+            f"{f['false_alerts_per_flight_hour']:.2f} |")
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "trajair")
+    parser.add_argument("--split", default="test", choices=("train", "test"))
     parser.add_argument("--predictors", default="cv,gmrnet")
     parser.add_argument("--subsets", default=",".join(SUBSETS))
+    parser.add_argument("--cutoffs", default=None, help="comma-separated; default: the config's first level")
+    parser.add_argument("--clear-after", default=None, help="comma-separated seconds; default: the config's")
+    parser.add_argument("--horizons", default=None, help="comma-separated seconds; default: the config's")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "alert_quality.md")
+    parser.add_argument("--tlogs", type=Path, default=None, help="keep the converted tlogs here (reused if present)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="markdown output; default benchmarks/results/alert_quality[_train].md")
     args = parser.parse_args()
     if not args.data.is_dir():
         print(f"TrajAir data not found at {args.data}; nothing to measure")
         return 0
-    rows = []
-    with tempfile.TemporaryDirectory() as work:
-        work = Path(work)
+    base = config.load(overrides=args.overrides)
+    cutoffs = [float(c) for c in args.cutoffs.split(",")] if args.cutoffs else [base.alert_levels[0].min_probability]
+    clears = [float(c) for c in args.clear_after.split(",")] if args.clear_after else [base.hysteresis.clear_after_s]
+    horizons = ([float(h) for h in args.horizons.split(",")] if args.horizons
+                else [base.alert_levels[0].max_time_to_los_s])
+    variants = [Variant(t, c, h, z) for t in THRESHOLDS for c in cutoffs for h in clears for z in horizons]
+    predictors = args.predictors.split(",")
+    out = args.out or ROOT / "benchmarks" / "results" / f"alert_quality{'_train' if args.split == 'train' else ''}.md"
+
+    scores: dict[tuple[Variant, str], list] = {}
+    lines = []
+    with tempfile.TemporaryDirectory() as scratch:
+        tlog_dir = args.tlogs or Path(scratch)
+        tlog_dir.mkdir(parents=True, exist_ok=True)
         for subset in args.subsets.split(","):
-            tlog = work / f"{subset}_test.tlog"
-            print(convert(args.data, subset, "test", tlog), flush=True)
-            for label, threshold in THRESHOLDS.items():
-                for predictor in args.predictors.split(","):
-                    cfg = config.load(overrides=[f"predictor={predictor}", *threshold, *args.overrides])
-                    alerts = work / f"{subset}_{predictor}_{len(threshold)}.jsonl"
-                    wall, _ = replay(cfg, tlog, alerts)
-                    result = alert_quality.score(cfg, alerts, tlog)
-                    rows.append((subset, label, predictor, result, wall))
-                    print(f"{subset} {label:16s} {predictor:7s} episodes {len(result.episodes):4d} "
-                          f"detected {result.detection_rate:6.1%} lead p50 {result.lead_time_median_s:5.1f} s "
-                          f"p10 {result.lead_time_p10_s:5.1f} s false {result.false_alerts:4d} "
-                          f"({result.false_alerts_per_flight_hour:5.2f}/flight-h) replay {wall:5.0f} s", flush=True)
-    lines = ["# Alert quality on the TrajAir test splits", "",
-             f"Settings: default config{' with ' + ', '.join(args.overrides) if args.overrides else ''}; "
-             "false alert = pair never within 1.5x both thresholds in the lookahead after the raise.", "",
-             "| split | thresholds | predictor | LoS episodes | detected | lead p50 (s) | lead p10 (s) "
-             "| false alerts | false / flight-h |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for subset, label, predictor, r, _ in rows:
-        lines.append(f"| {subset} | {label} | {predictor} | {len(r.episodes)} | {r.detection_rate:.1%} | "
-                     f"{r.lead_time_median_s:.1f} | {r.lead_time_p10_s:.1f} | {r.false_alerts} | "
-                     f"{r.false_alerts_per_flight_hour:.2f} |")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n")
-    print(f"wrote {args.out}")
+            tlog = tlog_dir / f"{subset}_{args.split}.tlog"
+            if not tlog.is_file():
+                print(convert(args.data, subset, args.split, tlog), flush=True)
+            truth = alert_quality.read_truth(base, tlog)
+            for predictor in predictors:
+                cfg = dataclasses.replace(base, predictor=predictor)
+                wall, events = replay(cfg, variants, tlog)
+                print(f"{subset} {predictor}: replay {wall:.0f} s", flush=True)
+                for variant, variant_events in zip(variants, events):
+                    result = alert_quality.score(variant.apply(cfg), variant_events, truth)
+                    scores.setdefault((variant, predictor), []).append(result)
+                    lines.append(row(subset, variant, predictor, pooled([result])))
+                    print(lines[-1], flush=True)
+
+    summary = [row("all", v, p, pooled(s)) for (v, p), s in scores.items()]
+    header = ["| split | thresholds | predictor | cut-off | clear after (s) | horizon (s) | LoS episodes | detected "
+              "| lead p50 (s) | lead p10 (s) | alerts | false alerts | false / flight-h |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    text = [f"# Alert quality on the TrajAir {args.split} splits", "",
+            f"Config: the defaults{' with ' + ', '.join(args.overrides) if args.overrides else ''}, "
+            f"{base.samples} samples; a false alert is a raised alert whose pair never came within "
+            f"{alert_quality.FALSE_ALERT_MARGIN}x both thresholds in the lookahead after the raise. "
+            f"Detected: raised before the loss of separation began and not cleared by then.", "",
+            "## All splits together", "", *header, *summary, "", "## By split", "", *header, *lines]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(text) + "\n")
+    figures = [{**dataclasses.asdict(v), "predictor": p,
+                **{k: (None if isinstance(x, float) and math.isnan(x) else x) for k, x in pooled(s).items()}}
+               for (v, p), s in scores.items()]
+    out.with_suffix(".json").write_text(json.dumps({"split": args.split, "subsets": args.subsets.split(","),
+                                                    "pooled": figures}, indent=1) + "\n")
+    print("\n".join(["", *header, *summary]))
+    print(f"wrote {out} and {out.with_suffix('.json')}")
     return 0
 
 

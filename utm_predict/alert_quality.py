@@ -139,7 +139,7 @@ class AlertScore:
 
 
 @dataclass
-class _Truth:
+class Truth:
     """The truth tlog once per aircraft per whole second, rows sorted by (second, aircraft)."""
 
     ids: list[str]  # sorted, so aircraft index order is id order
@@ -151,9 +151,14 @@ class _Truth:
     at_field_level: np.ndarray  # (N,) bool, below ground.max_height_m at any speed
 
 
-def score(cfg: Config, alerts: str | Path | Iterable[Mapping | AlertEvent], truth_tlog: str | Path) -> AlertScore:
-    """Score `alerts` (a JSON-lines path, or events as dicts or AlertEvents) against `truth_tlog`."""
-    truth = _read_truth(cfg, truth_tlog)
+def score(cfg: Config, alerts: str | Path | Iterable[Mapping | AlertEvent], truth: str | Path | Truth) -> AlertScore:
+    """Score `alerts` (a JSON-lines path, or events as dicts or AlertEvents) against a truth tlog.
+
+    `truth` may also be the tlog already read with `read_truth` (with the same
+    reference and ground settings), to score many runs on one recording.
+    """
+    if not isinstance(truth, Truth):
+        truth = read_truth(cfg, truth)
     code, second, los = _near_pair_seconds(cfg, truth)
     n_ids = len(truth.ids)
     near_seconds = _seconds_by_pair(code, second)
@@ -180,7 +185,8 @@ def score(cfg: Config, alerts: str | Path | Iterable[Mapping | AlertEvent], trut
     return AlertScore(tuple(episodes), tuple(scored_alerts), flight_hours, float(cfg.lookahead_s))
 
 
-def _read_truth(cfg: Config, tlog_path: str | Path) -> _Truth:
+def read_truth(cfg: Config, tlog_path: str | Path) -> Truth:
+    """The positions recorded in `tlog_path`, once per aircraft per second, in `cfg`'s frame."""
     frame = geo.LocalFrame(cfg.reference.lat, cfg.reference.lon, cfg.reference.elevation_m)
     rejects = Rejects()
     decoder = Decoder(frame, rejects)
@@ -212,7 +218,7 @@ def _read_truth(cfg: Config, tlog_path: str | Path) -> _Truth:
     on_ground = (speed < cfg.ground.max_speed_ms) & at_field_level
 
     order = np.lexsort((aircraft, second))
-    return _Truth(ids, index, second[order], aircraft[order], position[order], on_ground[order],
+    return Truth(ids, index, second[order], aircraft[order], position[order], on_ground[order],
                   at_field_level[order])
 
 
@@ -225,7 +231,7 @@ def _speed_from_positions(aircraft: np.ndarray, second: np.ndarray, position: np
     return np.where(np.isnan(before), after, before)
 
 
-def _near_pair_seconds(cfg: Config, truth: _Truth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _near_pair_seconds(cfg: Config, truth: Truth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(pair code, second, inside both thresholds) of every pair-second within the false-alert
     margin and not runway traffic, sorted by (pair code, second).
 
@@ -263,7 +269,7 @@ def _near_pair_seconds(cfg: Config, truth: _Truth) -> tuple[np.ndarray, np.ndarr
     return code[order], second[order], los[order]
 
 
-def _runway_traffic(truth: _Truth, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+def _runway_traffic(truth: Truth, first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """The daemon's rule (conflict.ConflictDetector): an aircraft on the ground and one at field
     level (parked, taxiing, or on a take-off or landing roll) are not an airborne encounter."""
     return ((truth.on_ground[first] & truth.at_field_level[second])

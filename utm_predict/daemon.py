@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from utm_predict import geo
-from utm_predict.alerts import AlertManager, JsonlSink, LogSink
+from utm_predict.alerts import AlertEvent, AlertManager, JsonlSink, LogSink
 from utm_predict.config import Config
-from utm_predict.conflict import ConflictDetector
+from utm_predict.conflict import Conflict, ConflictDetector
 from utm_predict.mavlink import collision
 from utm_predict.mavlink.decode import Decoder
 from utm_predict.mavlink.source import open_source
@@ -69,6 +69,40 @@ def wind_along_model_axes(from_deg: float, speed_ms: float, frame_map: geo.Frame
     return frame_map.velocity_to_model(np.array([speed_ms * np.sin(toward), speed_ms * np.cos(toward)]))
 
 
+@dataclass(frozen=True)
+class CyclePrediction:
+    """One cycle's aircraft and their predicted futures: what conflict detection reads."""
+
+    ids: list[str]
+    positions_m: np.ndarray  # (N, 3) ENU now
+    samples_m: np.ndarray  # (N, S, 120, 3) ENU at t+1 … t+120 s
+    on_ground: np.ndarray  # (N,) bool
+    at_field_level: np.ndarray  # (N,) bool
+    predictor_of: dict[str, str]  # aircraft → the predictor that produced its samples
+
+
+class AlertPipeline:
+    """Conflict detection and the alert lifecycle for one config's separation, alert levels and hysteresis."""
+
+    def __init__(self, cfg: Config, sinks: list) -> None:
+        self.detector = ConflictDetector(cfg.separation, cfg.lookahead_s)
+        self.alerts = AlertManager(cfg.alert_levels, cfg.hysteresis, sinks)
+        self.events = Counter()
+        # Pipelines with equal keys find the same conflicts in a cycle.
+        self.detection_key = (cfg.separation, cfg.lookahead_s)
+
+    def detect(self, prediction: CyclePrediction | None) -> list[Conflict]:
+        if prediction is None:
+            return []
+        return self.detector.detect(prediction.ids, prediction.positions_m, prediction.samples_m,
+                                    prediction.on_ground, prediction.at_field_level)
+
+    def update(self, now: float, conflicts: list[Conflict], prediction: CyclePrediction | None) -> list[AlertEvent]:
+        events = self.alerts.update(now, conflicts, {} if prediction is None else prediction.predictor_of)
+        self.events.update(event.event for event in events)
+        return events
+
+
 class Daemon:
     """Decode → track → predict → detect → alert, one message at a time."""
 
@@ -80,8 +114,9 @@ class Daemon:
         self.predictor = GuardedPredictor(*self._usable(predictor))
         self.decoder = Decoder(self.frame, self.rejects)
         self.tracks = TrackTable(cfg.tracking, cfg.ground, self.rejects)
-        self.detector = ConflictDetector(cfg.separation, cfg.lookahead_s)
-        self.alerts = AlertManager(cfg.alert_levels, cfg.hysteresis, sinks)
+        self.pipeline = AlertPipeline(cfg, sinks)
+        # Further settings alerting on the same predictions: one replay compares many.
+        self.extra_pipelines: list[AlertPipeline] = []
         self.wind = wind_along_model_axes(cfg.wind.from_deg, cfg.wind.speed_ms, self.frame_map)
         self.rng = np.random.default_rng(cfg.seed)
         self.n_samples = cfg.samples if self.predictor.model.stochastic else 1
@@ -89,7 +124,6 @@ class Daemon:
         self.now: float | None = None
         self.messages = Counter()
         self.aircraft_seen: set[str] = set()
-        self.events = Counter()
         self.cycle_stats = CycleStats()
         self.predictions = Counter()  # aircraft-cycles predicted, by predictor
 
@@ -137,26 +171,44 @@ class Daemon:
             self.cycle(self.next_cycle)
             self.next_cycle += cycle_s
 
-    def cycle(self, now: float) -> list:
-        started = wallclock.perf_counter()
+    @property
+    def alerts(self) -> AlertManager:
+        return self.pipeline.alerts
+
+    @property
+    def events(self) -> Counter:
+        return self.pipeline.events
+
+    def add_alert_settings(self, cfg: Config, sinks: list) -> AlertPipeline:
+        """Also detect conflicts and alert with `cfg`'s separation, alert levels, hysteresis and lookahead."""
+        pipeline = AlertPipeline(cfg, sinks)
+        self.extra_pipelines.append(pipeline)
+        return pipeline
+
+    def predict(self, now: float) -> CyclePrediction | None:
+        """Every tracked aircraft's future, or None with fewer than two aircraft (no pair to check)."""
         self.tracks.prune(now)
         snapshot = self.tracks.snapshot(now)
-        conflicts = []
-        if len(snapshot.ids) >= 2:
-            past_km = self.frame_map.to_model(snapshot.positions)
-            wind = np.broadcast_to(self.wind, (len(snapshot.ids), past_km.shape[1], 2))
-            batch = PastBatch(past_km, np.ascontiguousarray(wind), np.zeros(len(snapshot.ids), dtype=np.int64))
-            samples_km, used = self.predictor.predict(batch, snapshot.complete, self.n_samples, self.rng)
-            samples_m = self.frame_map.to_enu(samples_km)
-            conflicts = self.detector.detect(snapshot.ids, snapshot.positions[:, -1], samples_m,
-                                             snapshot.on_ground, snapshot.at_field_level)
-            self.predictions.update(used)
-            predictor_of = dict(zip(snapshot.ids, used))
-        else:
-            predictor_of = {}
-        events = self.alerts.update(now, conflicts, predictor_of)
-        for event in events:
-            self.events[event.event] += 1
+        if len(snapshot.ids) < 2:
+            return None
+        past_km = self.frame_map.to_model(snapshot.positions)
+        wind = np.broadcast_to(self.wind, (len(snapshot.ids), past_km.shape[1], 2))
+        batch = PastBatch(past_km, np.ascontiguousarray(wind), np.zeros(len(snapshot.ids), dtype=np.int64))
+        samples_km, used = self.predictor.predict(batch, snapshot.complete, self.n_samples, self.rng)
+        self.predictions.update(used)
+        return CyclePrediction(snapshot.ids, snapshot.positions[:, -1], self.frame_map.to_enu(samples_km),
+                               snapshot.on_ground, snapshot.at_field_level, dict(zip(snapshot.ids, used)))
+
+    def cycle(self, now: float) -> list[AlertEvent]:
+        started = wallclock.perf_counter()
+        prediction = self.predict(now)
+        conflicts = {self.pipeline.detection_key: self.pipeline.detect(prediction)}
+        events = self.pipeline.update(now, conflicts[self.pipeline.detection_key], prediction)
+        for pipeline in self.extra_pipelines:
+            key = pipeline.detection_key
+            if key not in conflicts:
+                conflicts[key] = pipeline.detect(prediction)
+            pipeline.update(now, conflicts[key], prediction)
         self.cycle_stats.add(wallclock.perf_counter() - started)
         return events
 
@@ -164,7 +216,8 @@ class Daemon:
         """Run the cycle due at the last message time and flush the sinks."""
         if self.now is not None:
             self.advance(self.now)
-            self.alerts.close(self.now)
+            for pipeline in (self.pipeline, *self.extra_pipelines):
+                pipeline.alerts.close(self.now)
 
     def status_line(self, messages_per_s: float) -> str:
         return (f"aircraft {len(self.tracks)}, "

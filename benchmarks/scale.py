@@ -1,0 +1,154 @@
+"""Daemon cycle time and memory with N simultaneous aircraft from real TrajAir tracks.
+
+Airborne TrajAir tracks from different days are replayed side by side: the
+N aircraft are dealt out to copies of the KBTP terminal area, `--per-airfield`
+to each (a busy field), and the copies are laid on a grid TILE_SPACING_KM
+apart, all flying at once. So the conflict detector sees a realistic traffic
+density over a wide area, and no copy's traffic comes near another's. The
+model only knows KBTP, so each aircraft is predicted in its own copy's frame
+(its past shifted back onto KBTP and its samples shifted out again): it is
+then inside the model's domain and predicted by the configured predictor
+(GMR-net by default), as traffic at the one real KBTP would be. All N form
+one scene, as in the daemon. Every second each aircraft reports once
+(through the tracker, as a decoded ADSB_VEHICLE would) and the daemon runs
+one cycle: tracking, prediction, conflict detection and alerts.
+
+Prints cycle time p50/p99 after the first 11 s (the history the model needs)
+and the process's resident memory; it does not pass or fail. Target: p99
+under 1 s at N = 500.
+
+    python benchmarks/scale.py [--data ../shared/data/trajair] [--sizes 10,100,500,1000] [--predictor gmrnet]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from utm_predict import config
+from utm_predict.daemon import Daemon
+from utm_predict.data import trajair
+from utm_predict.mavlink.decode import Observation
+from utm_predict.predict.base import PAST_STEPS, PastBatch
+from utm_predict.predict.registry import load_predictor
+
+ROOT = Path(__file__).resolve().parents[1]
+GROUP, FRAME, AIRCRAFT, X, Y, Z = (trajair.ROW_FIELDS.index(f) for f in ("group", "frame", "aircraft", "x", "y", "z"))
+START_TIME = 1_767_225_600.0
+# Farther apart than two terminal areas (5.9 km) plus two minutes of flight each way.
+TILE_SPACING_KM = 40.0
+
+
+class TiledAirfields:
+    """The daemon's guarded predictor applied to each aircraft in the frame of its own airfield copy."""
+
+    def __init__(self, guarded) -> None:
+        self.guarded = guarded
+        self.model = guarded.model
+        self.name = guarded.name
+
+    def predict(self, batch: PastBatch, complete: np.ndarray, n_samples: int, rng: np.random.Generator):
+        offset = np.zeros((len(batch), 3))
+        offset[:, :2] = np.round(batch.positions[:, -1, :2] / TILE_SPACING_KM) * TILE_SPACING_KM
+        local = PastBatch(batch.positions - offset[:, None], batch.wind, batch.scene)
+        samples, used = self.guarded.predict(local, complete, n_samples, rng)
+        return samples + offset[:, None, None], used
+
+
+def tile_offsets_km(n: int, per_airfield: int) -> np.ndarray:
+    """(n, 3) km: aircraft i flies in airfield copy i // per_airfield, on a square grid."""
+    tile = np.arange(n) // per_airfield
+    side = int(np.ceil(np.sqrt(tile[-1] + 1)))
+    offsets = np.zeros((n, 3))
+    offsets[:, 0], offsets[:, 1] = tile % side * TILE_SPACING_KM, tile // side * TILE_SPACING_KM
+    return offsets
+
+
+def airborne_segments(data_dir: Path, seconds: int) -> np.ndarray:
+    """(K, seconds, 3) km model-frame tracks: gap-free runs with altitude, from every split found."""
+    segments = []
+    for subset in trajair.SUBSETS:
+        for split in ("test", "train"):
+            try:
+                rows = trajair.read_rows(data_dir, subset, split)
+            except FileNotFoundError:
+                continue
+            if len(rows) == 0:
+                continue
+            # A run breaks where the track changes, a second is missing or the altitude is unknown.
+            breaks = np.r_[True, (rows[1:, GROUP] != rows[:-1, GROUP]) | (rows[1:, AIRCRAFT] != rows[:-1, AIRCRAFT])
+                           | (np.diff(rows[:, FRAME]) != 1)] | (rows[:, Z] == 0)
+            starts = np.flatnonzero(breaks)
+            ends = np.r_[starts[1:], len(rows)]
+            for s, e in zip(starts, ends):
+                # Several disjoint pieces of one long run are separate aircraft here.
+                for first in range(s, e - seconds + 1, seconds):
+                    segments.append(rows[first:first + seconds, [X, Y, Z]])
+    return np.array(segments).reshape(-1, seconds, 3)
+
+
+def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int) -> np.ndarray:
+    """Seconds of each cycle after the history has filled, with one aircraft per track."""
+    daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[])
+    daemon.predictor = TiledAirfields(daemon.predictor)
+    n, seconds, _ = tracks_km.shape
+    positions = daemon.frame_map.to_enu(tracks_km + tile_offsets_km(n, per_airfield)[:, None])  # (N, T, 3) m
+    velocity = np.gradient(positions, axis=1)  # m/s: 1 s apart
+    ids = [f"{0x100000 + i:06X}" for i in range(n)]
+    durations = []
+    for second in range(seconds):
+        now = START_TIME + second
+        for i, aircraft in enumerate(ids):
+            daemon.tracks.update(Observation(aircraft, now - 0.5, positions[i, second], velocity[i, second], "adsb"))
+        started = time.perf_counter()
+        daemon.cycle(now)
+        durations.append(time.perf_counter() - started)
+    used = daemon.predictions.most_common()
+    print(f"  aircraft-cycles by predictor: {', '.join(f'{k} {v}' for k, v in used)}; "
+          f"alerts raised {daemon.events['raised']}", flush=True)
+    return np.array(durations[PAST_STEPS:])
+
+
+def rss_mib() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "trajair")
+    parser.add_argument("--sizes", default="10,100,500,1000")
+    parser.add_argument("--predictor", default="gmrnet")
+    parser.add_argument("--per-airfield", type=int, default=10, help="aircraft flying at each airfield copy")
+    parser.add_argument("--seconds", type=int, default=PAST_STEPS + 40, help="seconds fed per size")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    args = parser.parse_args()
+    if not args.data.is_dir():
+        print(f"TrajAir data not found at {args.data}; nothing to measure")
+        return 0
+    cfg = config.load(overrides=[f"predictor={args.predictor}", *args.overrides])
+    segments = airborne_segments(args.data, args.seconds)
+    rng = np.random.default_rng(0)
+    print(f"{len(segments)} airborne {args.seconds}-s tracks from TrajAir; predictor {cfg.predictor}, "
+          f"{cfg.samples} samples, {args.per_airfield} aircraft per airfield copy, separation {cfg.separation.horizontal_m:.0f} m / {cfg.separation.vertical_m:.0f} m")
+    for n in (int(s) for s in args.sizes.split(",")):
+        if n > len(segments):
+            print(f"N = {n}: only {len(segments)} tracks, skipped")
+            continue
+        before = rss_mib()
+        d = cycle_times(cfg, segments[rng.choice(len(segments), n, replace=False)], args.per_airfield) * 1000
+        print(f"N = {n:5d}: cycle p50 {np.median(d):7.1f} ms, p99 {np.percentile(d, 99):7.1f} ms, "
+              f"max {d.max():7.1f} ms; RSS {before:.0f} -> {rss_mib():.0f} MiB "
+              f"(peak {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
