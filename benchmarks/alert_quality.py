@@ -11,7 +11,7 @@ does not pass or fail.
     python benchmarks/alert_quality.py [--data ../shared/data/trajair] [--predictors cv,gmrnet]
     # tuning the cut-off and clear delay, on the train splits only:
     python benchmarks/alert_quality.py --split train --cutoffs 0.2,0.4,0.6,0.8 --clear-after 5,10,20 \
-        --horizons 60,90,120
+        --horizons 60,90,120 --raise-after 0,3
 
 A cut-off sets the first alert level's minimum probability and a horizon
 its maximum time to loss of separation (the later levels' are held to at
@@ -51,6 +51,7 @@ class Variant:
     cutoff: float
     clear_after_s: float
     horizon_s: float
+    raise_after_s: float
 
     def apply(self, cfg: config.Config) -> config.Config:
         levels = tuple(dataclasses.replace(level, min_probability=max(level.min_probability, self.cutoff),
@@ -59,7 +60,8 @@ class Variant:
         levels = (dataclasses.replace(levels[0], min_probability=self.cutoff, max_time_to_los_s=self.horizon_s),
                   *levels[1:])
         return dataclasses.replace(cfg, separation=THRESHOLDS[self.thresholds], alert_levels=levels,
-                                   hysteresis=dataclasses.replace(cfg.hysteresis, clear_after_s=self.clear_after_s))
+                                   hysteresis=dataclasses.replace(cfg.hysteresis, clear_after_s=self.clear_after_s,
+                                                                 raise_after_s=self.raise_after_s))
 
 
 class Collected:
@@ -106,7 +108,7 @@ def pooled(scores: list[alert_quality.AlertScore]) -> dict:
 
 def row(subset: str, variant: Variant, predictor: str, f: dict) -> str:
     return (f"| {subset} | {variant.thresholds} | {predictor} | {variant.cutoff:g} | {variant.clear_after_s:g} | "
-            f"{variant.horizon_s:g} | "
+            f"{variant.horizon_s:g} | {variant.raise_after_s:g} | "
             f"{f['episodes']} | {f['detected']} ({f['detection_rate']:.1%}) | {f['lead_time_median_s']:.1f} | "
             f"{f['lead_time_p10_s']:.1f} | {f['alerts_raised']} | {f['false_alerts']} | "
             f"{f['false_alerts_per_flight_hour']:.2f} |")
@@ -121,6 +123,7 @@ def main() -> int:
     parser.add_argument("--cutoffs", default=None, help="comma-separated; default: the config's first level")
     parser.add_argument("--clear-after", default=None, help="comma-separated seconds; default: the config's")
     parser.add_argument("--horizons", default=None, help="comma-separated seconds; default: the config's")
+    parser.add_argument("--raise-after", default=None, help="comma-separated seconds; default: the config's")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--tlogs", type=Path, default=None, help="keep the converted tlogs here (reused if present)")
     parser.add_argument("--out", type=Path, default=None,
@@ -134,7 +137,9 @@ def main() -> int:
     clears = [float(c) for c in args.clear_after.split(",")] if args.clear_after else [base.hysteresis.clear_after_s]
     horizons = ([float(h) for h in args.horizons.split(",")] if args.horizons
                 else [base.alert_levels[0].max_time_to_los_s])
-    variants = [Variant(t, c, h, z) for t in THRESHOLDS for c in cutoffs for h in clears for z in horizons]
+    raises = [float(r) for r in args.raise_after.split(",")] if args.raise_after else [base.hysteresis.raise_after_s]
+    variants = [Variant(t, c, h, z, r) for t in THRESHOLDS for c in cutoffs for h in clears for z in horizons
+                for r in raises]
     predictors = args.predictors.split(",")
     out = args.out or ROOT / "benchmarks" / "results" / f"alert_quality{'_train' if args.split == 'train' else ''}.md"
 
@@ -159,9 +164,9 @@ def main() -> int:
                     print(lines[-1], flush=True)
 
     summary = [row("all", v, p, pooled(s)) for (v, p), s in scores.items()]
-    header = ["| split | thresholds | predictor | cut-off | clear after (s) | horizon (s) | LoS episodes | detected "
+    header = ["| split | thresholds | predictor | cut-off | clear after (s) | horizon (s) | raise after (s) | LoS episodes | detected "
               "| lead p50 (s) | lead p10 (s) | alerts | false alerts | false / flight-h |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     text = [f"# Alert quality on the TrajAir {args.split} splits", "",
             f"Config: the defaults{' with ' + ', '.join(args.overrides) if args.overrides else ''}, "
             f"{base.samples} samples; a false alert is a raised alert whose pair never came within "

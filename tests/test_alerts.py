@@ -138,3 +138,21 @@ def test_close_flushes_sinks() -> None:
 def test_levels_are_required() -> None:
     with pytest.raises(ValueError):
         AlertManager((), CFG.hysteresis, [])
+
+
+def _confirming_manager(seconds: float) -> AlertManager:
+    cfg = config.load(overrides=[f"hysteresis.raise_after_s={seconds}"])
+    return AlertManager(cfg.alert_levels, cfg.hysteresis, [])
+
+
+def test_raise_waits_for_the_conflict_to_persist() -> None:
+    # A one-cycle blip is not raised; a conflict that persists 3 s is, with its level of that moment.
+    assert _run(_confirming_manager(3), [0.3, None, 0.3, 0.3, 0.6, 0.6, 0.6]) == [(5, "raised", "warning")]
+    # The wait restarts after a cycle without a qualifying conflict.
+    assert _run(_confirming_manager(2), [0.3, 0.3, 0.1, 0.3, 0.3, 0.3]) == [(5, "raised", "caution")]
+
+
+def test_a_loss_of_separation_now_is_raised_without_waiting() -> None:
+    manager = _confirming_manager(10)
+    events = manager.update(T0, [_conflict(1.0, current=True)], {"A1B2C3": "cv", "sys1": "cv"})
+    assert [(e.event, e.level, e.current_los) for e in events] == [("raised", "warning", True)]

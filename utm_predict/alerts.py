@@ -1,6 +1,7 @@
 """Alert lifecycle (raised, updated, cleared) and the sinks that record it.
 
-A pair's alert is raised when it first qualifies for a level. Its level rises
+A pair's alert is raised when it has qualified for a level for
+`hysteresis.raise_after_s` (at once for a loss of separation now). Its level rises
 at once; it falls, and the alert clears, only after the pair has stayed below
 for `hysteresis.clear_after_s`. Clearing also needs the probability to fall
 under the first level's threshold times `clear_probability_factor`, so a pair
@@ -124,6 +125,7 @@ class AlertManager:
         self.sinks = list(sinks)
         self._clear_below = levels[0].min_probability * hysteresis.clear_probability_factor
         self._alerts: dict[tuple[str, str], _Alert] = {}
+        self._qualifying_since: dict[tuple[str, str], float] = {}  # pairs without an alert yet
 
     @property
     def active(self) -> dict[tuple[str, str], str]:
@@ -147,13 +149,18 @@ class AlertManager:
         current = {c.aircraft: c for c in conflicts}
         hold = self.hysteresis.clear_after_s
         events = []
-        for pair in sorted(current.keys() | self._alerts.keys()):
+        for pair in sorted(current.keys() | self._alerts.keys() | self._qualifying_since.keys()):
             conflict = current.get(pair)
             target = -1 if conflict is None else self.level_of(conflict)
             alert = self._alerts.get(pair)
             predictor = None if conflict is None else "+".join(sorted({name_of(pair[0]), name_of(pair[1])}))
             if alert is None:
-                if target >= 0:
+                if target < 0:
+                    self._qualifying_since.pop(pair, None)
+                    continue
+                since = self._qualifying_since.setdefault(pair, now)
+                if conflict.current_los or now - since >= self.hysteresis.raise_after_s:
+                    del self._qualifying_since[pair]
                     alert = _Alert(_alert_id(pair, now), target, conflict, predictor)
                     self._alerts[pair] = alert
                     self._emit(events, now, "raised", alert)

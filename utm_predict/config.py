@@ -45,6 +45,7 @@ class AlertLevel:
 class Hysteresis:
     clear_probability_factor: float
     clear_after_s: float
+    raise_after_s: float
 
 
 @dataclass(frozen=True)
@@ -259,6 +260,7 @@ def from_mapping(m: dict[str, Any]) -> Config:
         hysteresis=Hysteresis(
             _number(h["clear_probability_factor"], "hysteresis.clear_probability_factor", 0.0, 1.0),
             _number(h["clear_after_s"], "hysteresis.clear_after_s", 0.0),
+            _number(h["raise_after_s"], "hysteresis.raise_after_s", 0.0),
         ),
         ground=Ground(
             _number(g["max_speed_ms"], "ground.max_speed_ms", 0.0),

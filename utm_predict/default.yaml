@@ -48,9 +48,13 @@ alert_levels:
 
 # An alert clears only after it has stayed below the first level's probability times
 # clear_probability_factor (or predicted no loss at all) for clear_after_s seconds.
+# An alert is raised only once the pair has met the first level for raise_after_s seconds
+# (0: at once), so one cycle's unlucky samples do not raise it; a loss of separation that
+# is happening now is raised at once.
 hysteresis:
   clear_probability_factor: 0.5
   clear_after_s: 5.0
+  raise_after_s: 0.0
 
 # Aircraft on the ground (slower than max_speed_ms and below max_height_m above the
 # reference elevation) are tracked, but two of them are never a conflict.
