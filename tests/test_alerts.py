@@ -11,7 +11,12 @@ from utm_predict import config
 from utm_predict.alerts import AlertManager, JsonlSink, LogSink
 from utm_predict.conflict import Conflict
 
-CFG = config.load()  # caution p ≥ 0.2 within 120 s, warning p ≥ 0.5 within 60 s; clear below 0.1 for 5 s
+# Pinned, so the lifecycle is tested whatever the shipped defaults:
+# caution p ≥ 0.2 within 120 s, warning p ≥ 0.5 within 60 s; clear below 0.1 for 5 s.
+LEVELS = ("alert_levels=[{name: caution, min_probability: 0.2, max_time_to_los_s: 120}, "
+          "{name: warning, min_probability: 0.5, max_time_to_los_s: 60}]")
+HYSTERESIS = ["hysteresis.clear_probability_factor=0.5", "hysteresis.clear_after_s=5", "hysteresis.raise_after_s=0"]
+CFG = config.load(overrides=[LEVELS, *HYSTERESIS])
 T0 = 1_767_225_600.0
 PAIR = ("A1B2C3", "sys1")
 
@@ -141,7 +146,7 @@ def test_levels_are_required() -> None:
 
 
 def _confirming_manager(seconds: float) -> AlertManager:
-    cfg = config.load(overrides=[f"hysteresis.raise_after_s={seconds}"])
+    cfg = config.load(overrides=[LEVELS, *HYSTERESIS, f"hysteresis.raise_after_s={seconds}"])
     return AlertManager(cfg.alert_levels, cfg.hysteresis, [])
 
 

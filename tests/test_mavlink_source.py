@@ -8,6 +8,7 @@ import time
 import pytest
 
 from utm_predict.mavlink import TlogWriter, encode_adsb_vehicle, encode_global_position_int, feed, open_source
+from utm_predict.mavlink.source import MAX_UDP_PEERS
 from utm_predict.rejects import Rejects
 
 T0 = 1767225600.0
@@ -163,6 +164,33 @@ def test_live_udp_counts_corruption_yields_receive_times_and_ticks():
     assert ticks == 2
     # The garbage and the packet cut short are bad data; neither swallows the next datagram.
     assert rejects.counts == {"crc": 1, "bad_data": 2}
+
+
+def test_udp_listener_remembers_a_bounded_number_of_senders():
+    # Every new source address would otherwise be kept, and sent to, forever.
+    port = free_udp_port()
+    source = open_source(f"udpin:127.0.0.1:{port}", Rejects())
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(MAX_UDP_PEERS + 20)]
+    try:
+        for n, sender in enumerate(senders):
+            sender.bind(("127.0.0.1", 0))
+            sender.sendto(packets(n + 1)[-1], ("127.0.0.1", port))
+        received = []
+        started = time.time()
+        for _, msg in source:
+            if msg is not None:
+                received.append(msg)
+            if len(received) == len(senders) or time.time() - started > 5:
+                break
+        peers = source._connection.clients
+        assert len(received) == len(senders)
+        assert len(peers) == MAX_UDP_PEERS
+        # The ones kept are the latest heard: they get the COLLISION output.
+        assert senders[-1].getsockname() in peers and senders[0].getsockname() not in peers
+    finally:
+        source.close()
+        for sender in senders:
+            sender.close()
 
 
 def test_live_source_stops_when_closed_from_another_thread():

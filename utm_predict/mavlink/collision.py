@@ -80,16 +80,13 @@ class CollisionSink:
 
 
 class InputLink:
-    """write(bytes) onto the connection a live source currently holds, while it holds one."""
+    """The input link of a live source, as the link a CollisionSink writes to."""
 
     def __init__(self, source) -> None:
         self._source = source
 
     def write(self, packet: bytes) -> None:
-        # The source may be between a lost connection and its reopening: the packet is dropped.
-        connection = self._source._connection
-        if connection is not None:
-            connection.write(packet)
+        self._source.send(packet)
 
 
 def open_sink(output: CollisionOutput, levels: tuple[AlertLevel, ...], source: MessageSource) -> CollisionSink | None:

@@ -29,6 +29,10 @@ log = logging.getLogger(__name__)
 TICK_S = 0.5
 REOPEN_AFTER_S = 1.0
 READ_BYTES = 65536
+# A udpin link sends (COLLISION output) to the senders heard within PEER_TIMEOUT_S,
+# and remembers at most MAX_UDP_PEERS of them.
+PEER_TIMEOUT_S = 30.0
+MAX_UDP_PEERS = 64
 
 
 class MessageSource(abc.ABC):
@@ -156,6 +160,7 @@ class LinkSource(MessageSource):
             # pymavlink reports a lost TCP peer with print(): keep stdout for alerts.
             with contextlib.redirect_stdout(sys.stderr):
                 data = connection.recv(READ_BYTES)
+            _forget_old_peers(connection)
         except (OSError, ValueError) as exc:
             data, reason = b"", str(exc)
         else:
@@ -165,6 +170,12 @@ class LinkSource(MessageSource):
             log.warning("MAVLink link %s failed (%s); reopening every %.0f s", self.url, reason, REOPEN_AFTER_S)
             self._drop_connection()
         return bytes(data)
+
+    def send(self, packet: bytes) -> None:
+        """Write `packet` on the link (to its UDP peers of the last PEER_TIMEOUT_S); dropped while it is down."""
+        connection = self._connection
+        if connection is not None:
+            connection.write(packet)
 
     def _drop_connection(self) -> None:
         connection, self._connection = self._connection, None
@@ -177,6 +188,23 @@ class LinkSource(MessageSource):
     def close(self) -> None:
         self._closed = True
         self._drop_connection()
+
+
+def _forget_old_peers(connection) -> None:
+    """Keep a UDP listener's senders to the MAX_UDP_PEERS heard most recently.
+
+    pymavlink remembers every sender address of a udpin link forever (it
+    sends to all of them); datagrams from ever new addresses would grow it
+    without bound.
+    """
+    peers = getattr(connection, "clients", None)
+    if not peers or len(peers) <= MAX_UDP_PEERS:
+        return
+    heard = connection.clients_last_alive
+    keep = set(sorted(peers, key=lambda a: heard.get(a, 0.0))[-MAX_UDP_PEERS:])
+    for address in peers - keep:
+        heard.pop(address, None)
+    connection.clients = keep
 
 
 def _stream_parser() -> mavlink.MAVLink:
@@ -195,7 +223,7 @@ def _connect(url: str):
         # One TCP attempt (retries=0): pymavlink would otherwise sleep and retry, printing to stdout.
         with contextlib.redirect_stdout(sys.stderr):
             return mavutil.mavlink_connection(device, baud=baud, source_system=255, source_component=0,
-                                              autoreconnect=False, retries=0)
+                                              autoreconnect=False, retries=0, udp_timeout=PEER_TIMEOUT_S)
     except (OSError, ValueError, ImportError) as exc:
         raise ValueError(f"cannot open MAVLink connection {url!r}: {exc}") from None
 
