@@ -24,6 +24,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import tempfile
 import time
@@ -151,7 +152,10 @@ def main() -> int:
         for subset in args.subsets.split(","):
             tlog = tlog_dir / f"{subset}_{args.split}.tlog"
             if not tlog.is_file():
-                print(convert(args.data, subset, args.split, tlog), flush=True)
+                # Written aside and renamed, so a run started alongside never reads half a file.
+                partial = tlog.with_name(f"{tlog.name}.{os.getpid()}.partial")
+                print(convert(args.data, subset, args.split, partial), flush=True)
+                partial.replace(tlog)
             truth = alert_quality.read_truth(base, tlog)
             for predictor in predictors:
                 cfg = dataclasses.replace(base, predictor=predictor)

@@ -41,16 +41,18 @@ def _alert_active_at(events: list[dict], pair: tuple[str, str], time: float) -> 
                          ids=["default thresholds", "1 nmi / 500 ft"])
 def test_departure_through_the_downwind_is_alerted_before_the_loss_of_separation(tmp_path, overrides):
     # replay_logs/README.md: A5D0F6 climbs out through AB2B09's downwind; separation is lost at
-    # 1767271253 (frame 45653) at the default thresholds. Both have two minutes of history, so
-    # both are inside the model's domain and GMR-net predicts them.
+    # 1767271253 (frame 45653) at the default thresholds, earlier at the wider ones. Both have
+    # two minutes of history, so both are inside the model's domain and GMR-net predicts them.
     events = _replay("encounter_7days4_g146.tlog", tmp_path, *overrides)
     raised = _alert_active_at(events, ("A5D0F6", "AB2B09"), 1767271253)
     assert raised is not None, "no alert live when separation was lost"
     assert raised["predictor"] == "gmrnet"
     assert 1767271253 - raised["time"] >= 20, "raised too late to act on"
-    cleared = [e for e in events if e["event"] == "cleared" and tuple(e["aircraft"]) == ("A5D0F6", "AB2B09")
-               and e["time"] > 1767271253]
-    assert cleared, "the alert never cleared after the aircraft separated"
+    if not overrides:
+        # They part vertically after 45665; within 1 nmi / 500 ft they stay until the file ends.
+        cleared = [e for e in events if e["event"] == "cleared" and tuple(e["aircraft"]) == ("A5D0F6", "AB2B09")
+                   and e["time"] > 1767271253]
+        assert cleared, "the alert never cleared after the aircraft separated"
 
 
 def test_parked_and_taxiing_aircraft_raise_no_alert(tmp_path):

@@ -15,9 +15,10 @@ connect: "udpin:0.0.0.0:14550"
 # Where alerts go: a JSON-lines file path (appended, flushed per event), or "-" for stdout.
 alerts: "alerts.jsonl"
 
-# Trajectory predictor: cv (constant velocity), gmr (plain Gaussian mixture regression)
-# or gmrnet (the TrajAirNet-guided mixture model).
-predictor: cv
+# Trajectory predictor: gmrnet (the TrajAirNet-guided mixture model, trained at KBTP; aircraft
+# outside its domain fall back to cv), gmr (plain Gaussian mixture regression) or cv
+# (constant velocity).
+predictor: gmrnet
 # Checkpoint file for gmr/gmrnet; null takes the model shipped with the package.
 checkpoint: null
 # Samples per aircraft drawn from a stochastic predictor (cv always uses one).
@@ -38,22 +39,29 @@ separation:
 
 # Alert levels, checked from the last (most severe) to the first. A pair gets the most
 # severe level whose conflict probability and time to loss of separation it meets.
+# The first level decides when an alert is raised. Its values, and clear_after_s and
+# tracking.drop_after_s, were chosen on the TrajAir train splits with
+# benchmarks/alert_quality.py (benchmarks/results/alert_quality_train.md): with GMR-net,
+# 20 s and p >= 0.8 keep the detections of longer horizons and lower cut-offs and cut the
+# false alerts by a factor of 5 to 10. A predicted time to loss is early (it is the first
+# second any sample pair loses separation), so the real loss is typically ~45 s away.
 alert_levels:
   - name: caution
-    min_probability: 0.2
-    max_time_to_los_s: 120
+    min_probability: 0.8
+    max_time_to_los_s: 20
   - name: warning
-    min_probability: 0.5
-    max_time_to_los_s: 60
+    min_probability: 0.96
+    max_time_to_los_s: 10
 
 # An alert clears only after it has stayed below the first level's probability times
 # clear_probability_factor (or predicted no loss at all) for clear_after_s seconds.
 # An alert is raised only once the pair has met the first level for raise_after_s seconds
 # (0: at once), so one cycle's unlucky samples do not raise it; a loss of separation that
-# is happening now is raised at once.
+# is happening now is raised at once. On the TrajAir train splits 3 s halved the false
+# alerts but missed 5-10% more losses of separation, so the default is 0.
 hysteresis:
   clear_probability_factor: 0.5
-  clear_after_s: 5.0
+  clear_after_s: 30.0
   raise_after_s: 0.0
 
 # Aircraft on the ground (slower than max_speed_ms and below max_height_m above the
@@ -63,8 +71,11 @@ ground:
   max_height_m: 60.0
 
 tracking:
-  # Seconds without a report after which a track is dropped.
-  drop_after_s: 30.0
+  # Seconds without a report after which a track is dropped, and no longer predicted. An
+  # aircraft gone silent (landed and switched off, or out of coverage) extrapolated for
+  # long raises false alerts: 10 s instead of 30 s removed a quarter of them on the
+  # TrajAir train splits and no detection.
+  drop_after_s: 10.0
   # Reports implying a faster move than this from the track are rejected as impossible.
   gate_speed_ms: 200.0
   # Kalman filter noise (constant-velocity model, 1 sigma), tuned on TrajAir tracks with
