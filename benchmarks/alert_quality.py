@@ -168,8 +168,8 @@ def main() -> int:
                     print(lines[-1], flush=True)
 
     summary = [row("all", v, p, pooled(s)) for (v, p), s in scores.items()]
-    header = ["| split | thresholds | predictor | cut-off | clear after (s) | horizon (s) | raise after (s) | LoS episodes | detected "
-              "| lead p50 (s) | lead p10 (s) | alerts | false alerts | false / flight-h |",
+    header = ["| split | thresholds | predictor | cut-off | clear after (s) | horizon (s) | raise after (s) "
+              "| LoS episodes | detected | lead p50 (s) | lead p10 (s) | alerts | false alerts | false / flight-h |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     text = [f"# Alert quality on the TrajAir {args.split} splits", "",
             f"Config: the defaults{' with ' + ', '.join(args.overrides) if args.overrides else ''}, "

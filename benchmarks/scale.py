@@ -137,7 +137,8 @@ def main() -> int:
     segments = airborne_segments(args.data, args.seconds)
     rng = np.random.default_rng(0)
     print(f"{len(segments)} airborne {args.seconds}-s tracks from TrajAir; predictor {cfg.predictor}, "
-          f"{cfg.samples} samples, {args.per_airfield} aircraft per airfield copy, separation {cfg.separation.horizontal_m:.0f} m / {cfg.separation.vertical_m:.0f} m")
+          f"{cfg.samples} samples, {args.per_airfield} aircraft per airfield copy, "
+          f"separation {cfg.separation.horizontal_m:.0f} m / {cfg.separation.vertical_m:.0f} m")
     for n in (int(s) for s in args.sizes.split(",")):
         if n > len(segments):
             print(f"N = {n}: only {len(segments)} tracks, skipped")

@@ -16,7 +16,7 @@ before its loss of separation, and no other alert was raised; each kind of
 impossible value was rejected under its reason; the daemon's resident memory
 after the warm-up did not grow. Prints the figures; exits 1 if a check fails.
 
-Run: python benchmarks/soak.py [--seconds 600] [--predictor cv]
+Run: python benchmarks/soak.py [--seconds 600] [--predictor gmrnet]
 """
 
 from __future__ import annotations
@@ -183,7 +183,7 @@ class Traffic:
         return [packet] * count
 
 
-def run_soak(seconds: float, predictor: str = "cv", seed: int = 0, workdir: Path | None = None,
+def run_soak(seconds: float, predictor: str = "gmrnet", seed: int = 0, workdir: Path | None = None,
              report=print) -> SoakResult:
     result = SoakResult()
     workdir = Path(workdir or tempfile.mkdtemp(prefix="utm-soak-"))
@@ -322,7 +322,7 @@ def _report(result: SoakResult, report) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=600.0, help="how long to feed the daemon (default 600)")
-    parser.add_argument("--predictor", default="cv")
+    parser.add_argument("--predictor", default="gmrnet")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workdir", type=Path, help="where the alerts and the daemon log go (default: a new temp dir)")
     args = parser.parse_args(argv)
