@@ -57,8 +57,11 @@ FLOOD_ICAO = 0xF100D5
 UAV_SYSTEM_ID = 42
 RSS_SAMPLE_S = 2.0
 TRACKED_AGE_S = 5.0  # a good aircraft counts as tracked when its track heard it this recently
-# Resident memory may settle during the first part of the run (allocator pools, first cycles).
+# Resident memory may settle during the first part of the run (allocator pools, first cycles),
+# and at least until the model has run: its first predictions (torch's buffers) come once a
+# track has 11 s of history.
 WARM_UP_SHARE = 0.25
+MIN_WARM_UP_S = 16.0
 RSS_GROWTH_LIMIT_KB = 16 * 1024
 METRIC = re.compile(r'^(\w+)(?:\{(.*)\})? (\S+)$')
 
@@ -283,7 +286,7 @@ def _check(result: SoakResult, traffic: Traffic, metrics: dict, alerts_path: Pat
         if not rejects.get(reason):
             failures.append(f"no input rejected as {reason}")
 
-    warm_at = max(RSS_SAMPLE_S, WARM_UP_SHARE * seconds)
+    warm_at = max(RSS_SAMPLE_S, MIN_WARM_UP_S, WARM_UP_SHARE * seconds)
     warm_kb = next(kb for t, kb in rss if t >= warm_at) if any(t >= warm_at for t, _ in rss) else rss[-1][1]
     last_kb, max_kb = rss[-1][1], max(kb for _, kb in rss)
     if last_kb - warm_kb > RSS_GROWTH_LIMIT_KB:

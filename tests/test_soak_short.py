@@ -18,8 +18,9 @@ def test_short_soak_passes_every_check(tmp_path: Path) -> None:
     sys.modules[spec.name] = soak  # its dataclasses look their module up there
     spec.loader.exec_module(soak)
     lines = []
-    # 18 s: the first encounter's loss of separation (14 s in) is inside the run.
-    result = soak.run_soak(18.0, workdir=tmp_path, report=lines.append)
+    # 30 s: the first encounter's loss of separation (14 s in) is inside the run, and memory
+    # is watched for the 14 s after the warm-up (soak.MIN_WARM_UP_S).
+    result = soak.run_soak(30.0, workdir=tmp_path, report=lines.append)
     assert not result.failures, "\n".join(lines)
     assert result.figures["encounters_checked"] == 1
-    assert result.figures["sent"]["flood"] >= 18 * soak.FLOOD_HZ * 0.9
+    assert result.figures["sent"]["flood"] >= 30 * soak.FLOOD_HZ * 0.9
