@@ -9,6 +9,11 @@ from pathlib import Path
 
 import pytest
 
+from utm_predict import config
+from utm_predict.daemon import Daemon
+from utm_predict.mavlink.source import open_source
+from utm_predict.predict.registry import load_predictor
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -57,3 +62,38 @@ def test_departure_through_the_downwind_is_alerted_before_the_loss_of_separation
 
 def test_parked_and_taxiing_aircraft_raise_no_alert(tmp_path):
     assert _replay("ground_7days1_g104.tlog", tmp_path) == []
+
+
+def test_extra_alert_settings_on_one_replay_match_separate_replays():
+    # The alert-quality benchmark scores many settings on one replay's predictions: each set
+    # must alert exactly as a daemon running with it alone would.
+    tlog = str(ROOT / "replay_logs" / "encounter_7days1_g24.tlog")
+    wide = ["separation.horizontal_m=1852", "separation.vertical_m=152.4", "hysteresis.clear_after_s=5"]
+    settings = [config.load(overrides=["predictor=gmrnet"]), config.load(overrides=["predictor=gmrnet", *wide])]
+
+    def replay(cfg, extra=()):
+        sinks = [[] for _ in range(1 + len(extra))]
+        daemon = Daemon(cfg, load_predictor("gmrnet"), sinks=[_ListSink(sinks[0])])
+        for other, sink in zip(extra, sinks[1:]):
+            daemon.add_alert_settings(other, [_ListSink(sink)])
+        with open_source(tlog, daemon.rejects) as source:
+            for t, msg in source:
+                daemon.handle(t, msg)
+        daemon.finish()
+        return sinks
+
+    together = replay(settings[0], settings[1:])
+    alone = [replay(cfg)[0] for cfg in settings]
+    assert together == alone
+    assert len(together[1]) > len(together[0]) > 0  # the wider volume alerts on more pairs
+
+
+class _ListSink:
+    def __init__(self, events: list) -> None:
+        self.events = events
+
+    def emit(self, event) -> None:
+        self.events.append(event)
+
+    def close(self) -> None:
+        """Nothing to flush."""
