@@ -41,10 +41,11 @@ separation:
 # severe level whose conflict probability and time to loss of separation it meets.
 # The first level decides when an alert is raised. Its values, and clear_after_s and
 # tracking.drop_after_s, were chosen on the TrajAir train splits with
-# benchmarks/alert_quality.py (benchmarks/results/alert_quality_train.md): with GMR-net,
-# 20 s and p >= 0.8 keep the detections of longer horizons and lower cut-offs and cut the
-# false alerts by a factor of 5 to 10. A predicted time to loss is early (it is the first
-# second any sample pair loses separation), so the real loss is typically ~45 s away.
+# benchmarks/alert_quality.py (benchmarks/results/alert_quality_train.md): with GMR-net at
+# 1 nmi / 500 ft, 20 s and p >= 0.8 detect 945 of 1102 losses of separation (at most 946
+# with longer horizons or lower cut-offs) with 58 false alerts (164 to 1621 at horizons of
+# 60 s and more). A predicted time to loss is early (the first second any sample pair
+# loses separation), so the real loss is typically ~45 s away.
 alert_levels:
   - name: caution
     min_probability: 0.8
