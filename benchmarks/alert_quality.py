@@ -11,7 +11,7 @@ does not pass or fail.
     python benchmarks/alert_quality.py [--data ../shared/data/trajair] [--predictors cv,gmrnet]
     # tuning the cut-off and clear delay, on the train splits only:
     python benchmarks/alert_quality.py --split train --cutoffs 0.2,0.4,0.6,0.8 --clear-after 5,10,20 \
-        --horizons 60,90,120 --raise-after 0,3
+        --horizons 20,60,120 --raise-after 0,3
 
 A cut-off sets the first alert level's minimum probability and a horizon
 its maximum time to loss of separation (the later levels' are held to at
@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from utm_predict import alert_quality, config
+from utm_predict.alerts import MemorySink
 from utm_predict.daemon import Daemon
 from utm_predict.data.trajair import SUBSETS
 from utm_predict.mavlink.source import open_source
@@ -55,32 +56,20 @@ class Variant:
     raise_after_s: float
 
     def apply(self, cfg: config.Config) -> config.Config:
-        levels = tuple(dataclasses.replace(level, min_probability=max(level.min_probability, self.cutoff),
-                                           max_time_to_los_s=min(level.max_time_to_los_s, self.horizon_s))
-                       for level in cfg.alert_levels)
-        levels = (dataclasses.replace(levels[0], min_probability=self.cutoff, max_time_to_los_s=self.horizon_s),
-                  *levels[1:])
+        first, *later = cfg.alert_levels
+        levels = (dataclasses.replace(first, min_probability=self.cutoff, max_time_to_los_s=self.horizon_s),
+                  *(dataclasses.replace(level, min_probability=max(level.min_probability, self.cutoff),
+                                        max_time_to_los_s=min(level.max_time_to_los_s, self.horizon_s))
+                    for level in later))
+        hysteresis = dataclasses.replace(cfg.hysteresis, clear_after_s=self.clear_after_s,
+                                         raise_after_s=self.raise_after_s)
         return dataclasses.replace(cfg, separation=THRESHOLDS[self.thresholds], alert_levels=levels,
-                                   hysteresis=dataclasses.replace(cfg.hysteresis, clear_after_s=self.clear_after_s,
-                                                                 raise_after_s=self.raise_after_s))
-
-
-class Collected:
-    """A sink that keeps the events in memory, for scoring."""
-
-    def __init__(self) -> None:
-        self.events = []
-
-    def emit(self, event) -> None:
-        self.events.append(event)
-
-    def close(self) -> None:
-        """Nothing to flush."""
+                                   hysteresis=hysteresis)
 
 
 def replay(cfg: config.Config, variants: list[Variant], tlog: Path) -> tuple[float, list[list]]:
     """Replay `tlog` once with `cfg`'s predictor; (wall seconds, the events of each variant)."""
-    sinks = [Collected() for _ in variants]
+    sinks = [MemorySink() for _ in variants]
     daemon = Daemon(variants[0].apply(cfg), load_predictor(cfg.predictor, cfg.checkpoint), sinks=[sinks[0]])
     for variant, sink in zip(variants[1:], sinks[1:]):
         daemon.add_alert_settings(variant.apply(cfg), [sink])

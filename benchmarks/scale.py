@@ -49,7 +49,6 @@ class TiledAirfields:
 
     def __init__(self, guarded) -> None:
         self.guarded = guarded
-        self.model = guarded.model
         self.name = guarded.name
 
     def predict(self, batch: PastBatch, complete: np.ndarray, n_samples: int, rng: np.random.Generator):

@@ -8,7 +8,7 @@ import logging
 import pytest
 
 from utm_predict import config
-from utm_predict.alerts import AlertManager, JsonlSink, LogSink
+from utm_predict.alerts import AlertManager, JsonlSink, LogSink, MemorySink
 from utm_predict.conflict import Conflict
 
 # Pinned, so the lifecycle is tested whatever the shipped defaults:
@@ -19,17 +19,6 @@ HYSTERESIS = ["hysteresis.clear_probability_factor=0.5", "hysteresis.clear_after
 CFG = config.load(overrides=[LEVELS, *HYSTERESIS])
 T0 = 1_767_225_600.0
 PAIR = ("A1B2C3", "sys1")
-
-
-class ListSink:
-    def __init__(self) -> None:
-        self.events, self.closed = [], False
-
-    def emit(self, event) -> None:
-        self.events.append(event)
-
-    def close(self) -> None:
-        self.closed = True
 
 
 def _conflict(p: float, t_los: float = 40.0, pair=PAIR, current: bool = False) -> Conflict:
@@ -83,7 +72,7 @@ def test_current_loss_is_the_most_severe_level() -> None:
 
 def test_each_episode_gets_its_own_stable_id() -> None:
     def ids():
-        sink = ListSink()
+        sink = MemorySink()
         manager = _manager(sink)
         _run(manager, [0.6] + [None] * 6 + [0.6])
         return [e.alert_id for e in sink.events]
@@ -133,7 +122,7 @@ def test_log_sink_warns_on_raise_and_informs_on_clear(caplog) -> None:
 
 
 def test_close_flushes_sinks() -> None:
-    sink = ListSink()
+    sink = MemorySink()
     manager = _manager(sink)
     _run(manager, [0.7])
     manager.close(T0 + 1)

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from utm_predict import config
+from utm_predict.alerts import MemorySink
 from utm_predict.daemon import Daemon
 from utm_predict.mavlink.source import open_source
 from utm_predict.predict.registry import load_predictor
@@ -72,28 +73,17 @@ def test_extra_alert_settings_on_one_replay_match_separate_replays():
     settings = [config.load(overrides=["predictor=gmrnet"]), config.load(overrides=["predictor=gmrnet", *wide])]
 
     def replay(cfg, extra=()):
-        sinks = [[] for _ in range(1 + len(extra))]
-        daemon = Daemon(cfg, load_predictor("gmrnet"), sinks=[_ListSink(sinks[0])])
+        sinks = [MemorySink() for _ in range(1 + len(extra))]
+        daemon = Daemon(cfg, load_predictor("gmrnet"), sinks=[sinks[0]])
         for other, sink in zip(extra, sinks[1:]):
-            daemon.add_alert_settings(other, [_ListSink(sink)])
+            daemon.add_alert_settings(other, [sink])
         with open_source(tlog, daemon.rejects) as source:
             for t, msg in source:
                 daemon.handle(t, msg)
         daemon.finish()
-        return sinks
+        return [sink.events for sink in sinks]
 
     together = replay(settings[0], settings[1:])
     alone = [replay(cfg)[0] for cfg in settings]
     assert together == alone
     assert len(together[1]) > len(together[0]) > 0  # the wider volume alerts on more pairs
-
-
-class _ListSink:
-    def __init__(self, events: list) -> None:
-        self.events = events
-
-    def emit(self, event) -> None:
-        self.events.append(event)
-
-    def close(self) -> None:
-        """Nothing to flush."""

@@ -65,6 +65,20 @@ class Sink(Protocol):
     def close(self) -> None: ...
 
 
+class MemorySink:
+    """Keeps the events in a list, for a program that scores them (benchmarks/alert_quality.py)."""
+
+    def __init__(self) -> None:
+        self.events: list[AlertEvent] = []
+        self.closed = False
+
+    def emit(self, event: AlertEvent) -> None:
+        self.events.append(event)
+
+    def close(self) -> None:
+        self.closed = True
+
+
 class JsonlSink:
     """One JSON object per line, appended and flushed per event ("-" is stdout)."""
 

@@ -58,8 +58,8 @@ alert_levels:
 # clear_probability_factor (or predicted no loss at all) for clear_after_s seconds.
 # An alert is raised only once the pair has met the first level for raise_after_s seconds
 # (0: at once), so one cycle's unlucky samples do not raise it; a loss of separation that
-# is happening now is raised at once. On the TrajAir train splits 3 s halved the false
-# alerts but missed 5-10% more losses of separation, so the default is 0.
+# is happening now is raised at once. On the TrajAir train splits 3 s cut the false
+# alerts by half or more but detected 5-13% fewer losses of separation, so the default is 0.
 hysteresis:
   clear_probability_factor: 0.5
   clear_after_s: 30.0
@@ -75,7 +75,7 @@ tracking:
   # Seconds without a report after which a track is dropped, and no longer predicted. An
   # aircraft gone silent (landed and switched off, or out of coverage) extrapolated for
   # long raises false alerts: 10 s instead of 30 s removed a quarter of them on the
-  # TrajAir train splits and no detection.
+  # TrajAir train splits, and 1-2 of some 940 detections.
   drop_after_s: 10.0
   # Reports implying a faster move than this from the track are rejected as impossible.
   gate_speed_ms: 200.0

@@ -79,16 +79,6 @@ class CollisionSink:
             self._link.close()
 
 
-class InputLink:
-    """The input link of a live source, as the link a CollisionSink writes to."""
-
-    def __init__(self, source) -> None:
-        self._source = source
-
-    def write(self, packet: bytes) -> None:
-        self._source.send(packet)
-
-
 def open_sink(output: CollisionOutput, levels: tuple[AlertLevel, ...], source: MessageSource) -> CollisionSink | None:
     """The sink `output` asks for: on its own connection, or on the input link of a live `source`.
 
@@ -97,6 +87,6 @@ def open_sink(output: CollisionOutput, levels: tuple[AlertLevel, ...], source: M
     if output.connect is not None:
         return CollisionSink(levels, _connect(output.connect))
     if source.live:
-        return CollisionSink(levels, InputLink(source), close_link=False)
+        return CollisionSink(levels, source, close_link=False)  # the source closes its own link
     log.warning("collision_output.connect is null and a replay has no link to send on: no COLLISION output")
     return None

@@ -171,7 +171,7 @@ class LinkSource(MessageSource):
             self._drop_connection()
         return bytes(data)
 
-    def send(self, packet: bytes) -> None:
+    def write(self, packet: bytes) -> None:
         """Write `packet` on the link (to its UDP peers of the last PEER_TIMEOUT_S); dropped while it is down."""
         connection = self._connection
         if connection is not None:

@@ -24,11 +24,10 @@ future points × 3) by a few PCA coefficients.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -216,7 +215,8 @@ def mixture_arrays(mixture: GaussianMixture, basis: LinearBasis | None) -> dict[
     return arrays
 
 
-def mixture_from_arrays(array: Callable[[str], np.ndarray], with_basis: bool) -> tuple[GaussianMixture, LinearBasis | None]:
+def mixture_from_arrays(array: Callable[[str], np.ndarray],
+                        with_basis: bool) -> tuple[GaussianMixture, LinearBasis | None]:
     """The inverse of `mixture_arrays`; `array(name)` reads one stored array."""
     mixture = GaussianMixture(array("weights"), array("means"), array("covariances"))
     basis = None
