@@ -13,6 +13,7 @@ import numpy as np
 
 from utm_predict import config
 from utm_predict.daemon import Daemon
+from utm_predict.airspace import AircraftClass
 from utm_predict.mavlink.decode import Observation
 from utm_predict.mavlink.source import open_source
 from utm_predict.predict.registry import load_predictor
@@ -54,7 +55,7 @@ def cycle_times(n_aircraft: int, cfg: config.Config, seconds: int = 30, seed: in
         started = time.perf_counter()
         here = position + velocity * second
         for i, aircraft in enumerate(ids):
-            daemon.tracks.update(Observation(aircraft, now - 0.5, here[i], velocity[i], "adsb"))
+            daemon.tracks.update(Observation(aircraft, now - 0.5, here[i], velocity[i], "adsb", AircraftClass.UNKNOWN))
         daemon.cycle(now)
         durations.append(time.perf_counter() - started)
     # The first 11 cycles build the history; the steady state is what the daemon lives in.

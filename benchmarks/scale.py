@@ -33,6 +33,7 @@ import numpy as np
 from utm_predict import config
 from utm_predict.daemon import Daemon
 from utm_predict.data import trajair
+from utm_predict.airspace import AircraftClass
 from utm_predict.mavlink.decode import Observation
 from utm_predict.predict.base import PAST_STEPS, PastBatch
 from utm_predict.predict.registry import load_predictor
@@ -103,7 +104,7 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int) ->
     for second in range(seconds):
         now = START_TIME + second
         for i, aircraft in enumerate(ids):
-            daemon.tracks.update(Observation(aircraft, now - 0.5, positions[i, second], velocity[i, second], "adsb"))
+            daemon.tracks.update(Observation(aircraft, now - 0.5, positions[i, second], velocity[i, second], "adsb", AircraftClass.UNKNOWN))
         started = time.perf_counter()
         daemon.cycle(now)
         durations.append(time.perf_counter() - started)

@@ -34,6 +34,7 @@ from scipy.signal import savgol_filter
 
 from utm_predict import config
 from utm_predict.data.trajair import SUBSETS, read_rows
+from utm_predict.airspace import AircraftClass, AirspaceRules
 from utm_predict.mavlink.decode import Observation
 from utm_predict.rejects import Rejects
 from utm_predict.tracking import TrackTable
@@ -78,16 +79,16 @@ def smooth(track: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return savgol_filter(track, SMOOTH_S, 2, axis=0), savgol_filter(track, SMOOTH_S, 2, deriv=1, axis=0)
 
 
-def run_filter(tracking: config.Tracking, ground: config.Ground, measured: list[np.ndarray],
+def run_filter(tracking: config.Tracking, cfg: config.Config, measured: list[np.ndarray],
                truth: list[np.ndarray] | None = None, velocity: list[np.ndarray] | None = None) -> dict:
     """Filter every track through one TrackTable; errors against truth where given."""
     rejects = Rejects()
-    table = TrackTable(tracking, ground, rejects)
+    table = TrackTable(tracking, cfg.identity, AirspaceRules.from_config(cfg), rejects)
     raw_err, filt_err, vel_err, innovation, spread = [], [], [], [], []
     for k, z in enumerate(measured):
         aircraft = f"{k:06X}"
         for t in range(len(z)):
-            if not table.update(Observation(aircraft, T0 + t, z[t], None, "adsb")):
+            if not table.update(Observation(aircraft, T0 + t, z[t], None, "adsb", AircraftClass.UNKNOWN)):
                 continue
             kf = table.track(aircraft).kf
             if t > 0:
@@ -150,7 +151,7 @@ def main() -> None:
         for qh, qv in [(1.0, 0.25), (2.0, 0.5), (3.0, 0.75), (4.0, 1.0), (6.0, 1.5)]:
             tr = dataclasses.replace(base, measurement_noise_horizontal_m=sh, measurement_noise_vertical_m=sv,
                                      process_noise_horizontal_ms2=qh, process_noise_vertical_ms2=qv)
-            r = run_filter(tr, cfg.ground, measured, list(truth), list(velocity))
+            r = run_filter(tr, cfg, measured, list(truth), list(velocity))
             print(f"{sh:5.1f} {sv:5.1f} {qh:5.2f} {qv:5.2f} | {rms_h(r['raw']):6.1f} {rms_h(r['filtered']):6.1f} "
                   f"{rms_h(r['velocity']):6.2f} | {rms_v(r['raw']):6.1f} {rms_v(r['filtered']):6.1f} "
                   f"{rms_v(r['velocity']):6.2f} | {r['nis_h']:5.2f} {r['nis_v']:5.2f}")
@@ -172,7 +173,7 @@ def main() -> None:
         for sigma_v in (3.0, 5.0, 10.0):
             for qv in (0.25, 0.75, 1.5):
                 tr = dataclasses.replace(base, measurement_noise_vertical_m=sigma_v, process_noise_vertical_ms2=qv)
-                r = run_filter(tr, cfg.ground, measured, list(truth), list(velocity))
+                r = run_filter(tr, cfg, measured, list(truth), list(velocity))
                 print(f"{grid_ft:4d}ft {sigma_v:5.1f} {qv:9.2f} | {rms_v(r['raw']):6.1f} {rms_v(r['filtered']):6.1f} "
                       f"{rms_v(r['velocity']):6.2f}")
 
@@ -186,7 +187,7 @@ def main() -> None:
         for qh, qv in [(1.0, 0.25), (2.0, 0.5), (3.0, 0.75), (5.0, 1.0)]:
             tr = dataclasses.replace(base, measurement_noise_horizontal_m=sigma_h, measurement_noise_vertical_m=sigma_v,
                                      process_noise_horizontal_ms2=qh, process_noise_vertical_ms2=qv)
-            r = run_filter(tr, cfg.ground, raw)
+            r = run_filter(tr, cfg, raw)
             print(f"{sigma_h:5.1f} {qh:5.2f} {sigma_v:5.1f} {qv:5.2f} | {rms_h(r['innovation']):7.1f} "
                   f"{r['loglik_h']:8.2f} {r['nis_h']:5.2f} | {rms_v(r['innovation']):7.1f} {r['loglik_v']:8.2f} "
                   f"{r['nis_v']:5.2f} | {r['gated']}")

@@ -47,7 +47,8 @@ def truth(tmp_path_factory) -> Path:
             tlog.write(_adsb(0xA00004, 500.0, 500.0, 0.0, 0.0, 0.0), time)
             tlog.write(_adsb(0xA00005, 510.0, 500.0, 0.0, 0.0, 0.0), time)
             lat, lon, alt = FRAME.to_wgs84(np.array([0.0, 800.0, up]))
-            tlog.write(encode_global_position_int(7, float(lat), float(lon), float(alt)), time + 0.25)
+            tlog.write(encode_global_position_int(7, float(lat), float(lon), float(alt), relative_alt_m=up),
+                       time + 0.25)
     return path
 
 

@@ -21,8 +21,13 @@ T0 = 1_767_225_600.0
 PAIR = ("A1B2C3", "sys1")
 
 
+SAMPLE_PAIRS = 10_000
+
+
 def _conflict(p: float, t_los: float = 40.0, pair=PAIR, current: bool = False) -> Conflict:
-    return Conflict(pair, p, 0.0 if current else t_los, 140.24, 12.46, current)
+    """A share p of the sample pairs first losing separation at t_los."""
+    losing = SAMPLE_PAIRS if current else round(p * SAMPLE_PAIRS)
+    return Conflict(pair, (0.0 if current else t_los,) * losing, SAMPLE_PAIRS, 140.24, 12.46, current)
 
 
 def _manager(*sinks) -> AlertManager:
@@ -97,11 +102,12 @@ def test_jsonl_record_has_the_documented_keys_in_order(tmp_path) -> None:
     assert lines[0] == '{"earlier": "run"}' and len(lines) == 2
     record = json.loads(lines[1])
     assert list(record) == ["time", "event", "level", "aircraft", "probability", "time_to_los_s",
-                            "min_horizontal_m", "min_vertical_m", "predictor", "current_los", "alert_id"]
+                            "earliest_time_to_los_s", "min_horizontal_m", "min_vertical_m", "predictor",
+                            "current_los", "alert_id", "classes"]
     assert record == {"time": T0 + 12.0, "event": "raised", "level": "warning", "aircraft": ["A1B2C3", "sys1"],
-                      "probability": 0.641, "time_to_los_s": 37.0, "min_horizontal_m": 140.2,
-                      "min_vertical_m": 12.5, "predictor": "gmrnet", "current_los": False,
-                      "alert_id": record["alert_id"]}
+                      "probability": 0.641, "time_to_los_s": 37.0, "earliest_time_to_los_s": 37.0,
+                      "min_horizontal_m": 140.2, "min_vertical_m": 12.5, "predictor": "gmrnet",
+                      "current_los": False, "alert_id": record["alert_id"], "classes": ["unknown", "unknown"]}
     assert len(record["alert_id"]) == 8
     manager.close(T0 + 13.0)
 

@@ -39,7 +39,8 @@ class BytesLink:
 
 
 def _event(kind: str, level: str, pair=("A1B2C3", "sys12")) -> AlertEvent:
-    return AlertEvent(T0, kind, level, pair, 0.8, 37.0, 140.2, 12.5, "cv", False, "abcd1234")
+    return AlertEvent(T0, kind, level, pair, 0.8, 37.0, 30.0, 140.2, 12.5, "cv", False, "abcd1234",
+                      ("light", "uav"))
 
 
 def _free_udp_port() -> int:

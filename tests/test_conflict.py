@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 
+from utm_predict import config
+from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.config import Separation
 from utm_predict.conflict import ConflictDetector
 from utm_predict.predict.base import PAST_STEPS, PastBatch
@@ -16,8 +18,19 @@ H, V = 609.6, 76.2
 LOOKAHEAD = 120.0
 
 
+UAS_H, UAS_V = 76.2, 30.5
+
+
 def _detector() -> ConflictDetector:
-    return ConflictDetector(Separation(H, V), LOOKAHEAD)
+    return ConflictDetector(AirspaceRules(Separation(H, V), Separation(UAS_H, UAS_V), config.load().ground),
+                            LOOKAHEAD)
+
+
+def _state(n: int, on_ground=None, manned_at_field_level=None, manned=None) -> AirspaceState:
+    """Airborne manned aircraft unless told otherwise."""
+    def flags(values, default):
+        return np.full(n, default) if values is None else np.asarray(values, bool)
+    return AirspaceState(flags(on_ground, False), flags(manned_at_field_level, False), flags(manned, True))
 
 
 def _predict(now, velocity):
@@ -27,10 +40,10 @@ def _predict(now, velocity):
     return ConstantVelocityPredictor().predict(PastBatch.single_scene(past), 1, np.random.default_rng(0))
 
 
-def _detect(now, velocity, on_ground=(False, False), ids=("AAAAAA", "BBBBBB"), at_field_level=None):
+def _detect(now, velocity, on_ground=(False, False), ids=("AAAAAA", "BBBBBB"), at_field_level=None, manned=None):
     samples = _predict(now, velocity)
-    return _detector().detect(list(ids), np.asarray(now, float), samples, np.asarray(on_ground),
-                              None if at_field_level is None else np.asarray(at_field_level))
+    return _detector().detect(list(ids), np.asarray(now, float), samples,
+                              _state(len(ids), on_ground, at_field_level, manned))
 
 
 def _closed_form_entry(dp, dv) -> float | None:
@@ -115,6 +128,18 @@ def test_a_take_off_roll_past_a_holding_aircraft_is_not_a_conflict_but_a_low_pas
     assert conflict.current_los
 
 
+def test_two_uavs_are_held_to_the_uas_minima_and_a_uav_and_a_manned_aircraft_to_the_manned_ones() -> None:
+    # Abeam at 150 m, level: inside 609.6 m, outside the UAS volume's 76.2 m.
+    abeam = [[0, 0, 40], [0, 150, 40]]
+    velocity = [[10, 0, 0], [10, 0, 0]]
+    assert _detect(abeam, velocity, manned=(False, False)) == []
+    (conflict,) = _detect(abeam, velocity, manned=(False, True))
+    assert conflict.current_los
+    # Head-on 20 m apart laterally: the UAS minima do apply.
+    (conflict,) = _detect([[-600, 0, 40], [600, 20, 40]], [[10, 0, 0], [-10, 0, 0]], manned=(False, False))
+    assert conflict.time_to_los_s == pytest.approx((1200 - UAS_H) / 20, abs=1.0)
+
+
 def test_probability_is_the_share_of_losing_sample_pairs() -> None:
     # A at the origin, hovering; B's 4 samples: two pass through, two stay 2 km away.
     now = np.array([[0.0, 0, 100], [3000.0, 0, 100]])
@@ -123,10 +148,27 @@ def test_probability_is_the_share_of_losing_sample_pairs() -> None:
     through = now[1] + t * [-50.0, 0, 0]
     away = now[1] + t * [0.0, 0, 0] + [0, 2000, 0]
     b = np.stack([through, away, through, away])[None]
-    (conflict,) = _detector().detect(["A", "B"], now, np.concatenate([a, b]), np.zeros(2, bool))
+    (conflict,) = _detector().detect(["A", "B"], now, np.concatenate([a, b]), _state(2))
     assert conflict.probability == pytest.approx((4 * 2) / (4 * 4))
-    assert conflict.time_to_los_s == math.floor((3000 - H) / 50) + 1
+    assert conflict.time_to_los_s == conflict.earliest_time_to_los_s == math.floor((3000 - H) / 50) + 1
     assert conflict.min_horizontal_m == pytest.approx(0.0)
+
+
+def test_each_horizon_counts_only_the_losses_within_it() -> None:
+    """One sample pair in 25 loses separation at 5 s, twenty at 100 s: p within 20 s is 1/25, not 21/25."""
+    now = np.array([[0.0, 0, 300], [20_000.0, 0, 300]])
+    t = np.arange(1, 121)[:, None]
+    a = np.broadcast_to(now[0], (5, 120, 3))  # A hovers in all five samples
+    # Five B samples: one reaches A at about 5 s, four at about 100 s (both well inside 609.6 m then).
+    early = now[0] + [H + 300.0, 0, 0] - t * [60.0, 0, 0]
+    late = now[0] + [100 * 50.0 + H - 10, 0, 0] - t * [50.0, 0, 0]
+    b = np.stack([early, late, late, late, late])
+    (conflict,) = _detector().detect(["A", "B"], now, np.stack([a, b]), _state(2))
+    # Every A sample is the same hover, so each B sample stands for 5 of the 25 sample pairs.
+    assert conflict.probability_within(20) == pytest.approx(5 / 25)
+    assert conflict.probability_within(120) == pytest.approx(25 / 25)
+    assert conflict.earliest_time_to_los_s == 6
+    assert conflict.time_to_los_s == 100
 
 
 def test_broad_phase_keeps_only_the_near_pair_among_a_thousand() -> None:
@@ -142,7 +184,7 @@ def test_broad_phase_keeps_only_the_near_pair_among_a_thousand() -> None:
     velocity = np.vstack([np.delete(velocity, 500, axis=0), [[15, 0, 0], [-15, 0, 0]]])
     ids = [f"{k:06X}" for k in range(len(now))]
     detector = _detector()
-    conflicts = detector.detect(ids, now, _predict(now, velocity), np.zeros(len(now), bool))
+    conflicts = detector.detect(ids, now, _predict(now, velocity), _state(len(now)))
     assert [c.aircraft for c in conflicts] == [(ids[-2], ids[-1])]
     assert conflicts[0].time_to_los_s == pytest.approx((3000 - H) / 30, abs=1.0)
     assert 1 <= detector.last_candidate_pairs <= 10  # of 499,500 pairs
@@ -150,7 +192,7 @@ def test_broad_phase_keeps_only_the_near_pair_among_a_thousand() -> None:
 
 def test_bad_shapes_are_refused() -> None:
     with pytest.raises(ValueError, match="samples"):
-        _detector().detect(["A", "B"], np.zeros((2, 3)), np.zeros((2, 1, 60, 3)), np.zeros(2, bool))
+        _detector().detect(["A", "B"], np.zeros((2, 3)), np.zeros((2, 1, 60, 3)), _state(2))
 
 
 def test_broad_phase_never_drops_a_pair_that_loses_separation() -> None:
@@ -161,7 +203,7 @@ def test_broad_phase_never_drops_a_pair_that_loses_separation() -> None:
     t = np.arange(1, 121)[None, None, :, None]
     turn = rng.normal(0, 0.3, (a, s, 1, 3))  # the samples fan out
     samples = now[:, None, None] + t * (velocity[:, None, None] + turn)
-    conflicts = _detector().detect([f"{k:02d}" for k in range(a)], now, samples, np.zeros(a, bool))
+    conflicts = _detector().detect([f"{k:02d}" for k in range(a)], now, samples, _state(a))
 
     expected = {}
     for i in range(a):

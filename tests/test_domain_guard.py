@@ -12,6 +12,7 @@ from utm_predict import config, geo
 from utm_predict.daemon import Daemon
 from utm_predict.predict.base import PastBatch
 from utm_predict.predict.cv import ConstantVelocityPredictor
+from utm_predict.airspace import AircraftClass
 from utm_predict.predict.domain import TRAJAIR_KBTP, GuardedPredictor
 from utm_predict.predict.registry import load_predictor
 
@@ -49,8 +50,17 @@ def test_domain_is_kbtp_within_its_radius_and_below_6000_ft() -> None:
     high = _straight_past([1.0, 0.5, 1.95], [0.04, 0, 0])
     no_altitude = _straight_past([1.0, 0.5, 0.0], [0.04, 0, 0])
     leaving = _straight_past([5.5, 0.0, 0.65], [0.05, 0, 0])  # crosses the edge during its past
-    assert TRAJAIR_KBTP.contains(np.stack([inside, far, high, no_altitude, leaving])).tolist() == \
+    light = [AircraftClass.LIGHT] * 5
+    assert TRAJAIR_KBTP.contains(np.stack([inside, far, high, no_altitude, leaving]), light).tolist() == \
         [True, False, False, False, False]
+
+
+def test_the_model_predicts_only_the_manned_fixed_wing_traffic_it_learnt() -> None:
+    inside = _straight_past([1.0, 0.5, 0.65], [0.04, 0, 0])
+    classes = list(AircraftClass)
+    known = TRAJAIR_KBTP.contains(np.stack([inside] * len(classes)), classes)
+    assert {c for c, k in zip(classes, known) if k} == {
+        AircraftClass.LIGHT, AircraftClass.SMALL, AircraftClass.LARGE, AircraftClass.UNKNOWN}
 
 
 def test_guard_predicts_with_the_model_only_inside_its_domain_with_full_history(gmrnet) -> None:
@@ -58,12 +68,17 @@ def test_guard_predicts_with_the_model_only_inside_its_domain_with_full_history(
         _straight_past([1.0, 0.5, 0.65], [0.04, 0, 0]),   # inside, complete
         _straight_past([-1.0, -0.8, 0.62], [0, 0.04, 0]),  # inside, history has a gap
         _straight_past([9.0, 3.0, 0.9], [-0.05, 0, 0]),    # outside the trained area
+        _straight_past([1.0, -0.5, 0.45], [0.01, 0, 0]),   # inside, but a UAV
+        _straight_past([0.5, 0.5, 0.5], [0.02, 0, 0]),     # inside, but a helicopter
     ])
     batch = PastBatch.single_scene(pasts)
-    complete = np.array([True, False, True])
-    samples, used = GuardedPredictor(gmrnet, TRAJAIR_KBTP).predict(batch, complete, 5, np.random.default_rng(0))
-    assert used == ["gmrnet", "cv", "cv"]
-    assert samples.shape == (3, 5, 120, 3)
+    complete = np.array([True, False, True, True, True])
+    classes = [AircraftClass.LIGHT, AircraftClass.UNKNOWN, AircraftClass.LIGHT, AircraftClass.UAV,
+               AircraftClass.ROTORCRAFT]
+    samples, used = GuardedPredictor(gmrnet, TRAJAIR_KBTP).predict(batch, complete, classes, 5,
+                                                                   np.random.default_rng(0))
+    assert used == ["gmrnet", "cv", "cv", "cv", "cv"]
+    assert samples.shape == (5, 5, 120, 3)
     straight = ConstantVelocityPredictor().predict(PastBatch.single_scene(pasts[1:]), 5)
     np.testing.assert_array_equal(samples[1:], straight)
     # The model's samples differ from each other (it is a distribution) and stay near the aircraft.

@@ -23,14 +23,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from utm_predict import geo
 from utm_predict.mavlink import Decoder, open_source
-from utm_predict.mavlink.decode import MAX_ALTITUDE_M, MAX_SPEED_MS, MIN_ALTITUDE_M
+from utm_predict.mavlink.fields import MAX_ALTITUDE_M, MAX_SPEED_MS, MIN_ALTITUDE_M
 from utm_predict.rejects import Rejects
 
 FRAME = geo.LocalFrame(40.774548, -79.959237, 380.4)
 EARTH_DIAMETER_M = 1.28e7
 FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-ID = re.compile(r"[0-9A-F]{6}|sys\d{1,3}")
-POSITION_TYPES = ("ADSB_VEHICLE", "GLOBAL_POSITION_INT")
+ID = re.compile(r"[0-9A-F]{6}|sys\d{1,3}|rid:[\x20-\x7e]+")
+POSITION_TYPES = ("ADSB_VEHICLE", "GLOBAL_POSITION_INT", "OPEN_DRONE_ID_LOCATION")
 
 
 def int_range(bits: int, signed: bool):
@@ -100,16 +100,18 @@ def hostile_packets():
                      st.binary(max_size=40).map(lambda b: b"\xfd" + b))
 
 
-def check(obs, decoder: Decoder, msg, rejects_before: int) -> None:
+def check(obs, decoder: Decoder, msg, rejects_before: int, msg_time: float) -> None:
     """A sane Observation, or None with the skip counted for a position message."""
     if obs is None:
         if msg.get_type() in POSITION_TYPES:
             assert decoder.rejects.total == rejects_before + 1
         return
-    assert ID.fullmatch(obs.aircraft_id) and obs.kind in ("adsb", "uav")
-    if obs.kind == "adsb":
-        assert int(obs.aircraft_id, 16) <= 0xFFFFFF
-    assert math.isfinite(obs.time) and math.isfinite(obs.report_age_s) and 0 <= obs.report_age_s <= 255
+    assert ID.fullmatch(obs.aircraft_id) and obs.source in ("adsb", "own_uav", "remote_id")
+    if obs.source == "adsb":
+        assert 0 < int(obs.aircraft_id, 16) <= 0xFFFFFF
+        # Placed at the time the receiver last heard it: at most 255 s (tslc) before the message.
+        assert 0 <= msg_time - obs.time <= 255
+    assert math.isfinite(obs.time)
     assert obs.position.shape == (3,) and np.isfinite(obs.position).all()
     assert np.abs(obs.position[:2]).max() <= EARTH_DIAMETER_M
     # The limits apply to the altitude MSL; the frame's subtraction may round by a few ulps.
@@ -123,7 +125,7 @@ def decode_all(messages, decoder: Decoder) -> None:
     for time, msg in messages:
         if msg is not None:
             before = decoder.rejects.total
-            check(decoder.decode(msg, time), decoder, msg, before)
+            check(decoder.decode(msg, time), decoder, msg, before, time)
 
 
 @pytest.fixture(scope="module")
@@ -215,7 +217,7 @@ FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_fr
 def test_decoder_on_adsb_vehicle_with_software_values(fields: dict, system: int) -> None:
     decoder = Decoder(FRAME, Rejects())
     msg = mavlink.MAVLink_adsb_vehicle_message(**fields)
-    check(decoder.decode(msg, 1_767_225_600.0), decoder, msg, 0)
+    check(decoder.decode(msg, 1_767_225_600.0), decoder, msg, 0, 1_767_225_600.0)
 
 
 @FUZZ
@@ -223,7 +225,7 @@ def test_decoder_on_adsb_vehicle_with_software_values(fields: dict, system: int)
 def test_decoder_on_global_position_int_with_software_values(fields: dict) -> None:
     decoder = Decoder(FRAME, Rejects())
     msg = mavlink.MAVLink_global_position_int_message(**fields)
-    check(decoder.decode(msg, 1_767_225_600.0), decoder, msg, 0)
+    check(decoder.decode(msg, 1_767_225_600.0), decoder, msg, 0, 1_767_225_600.0)
 
 
 @FUZZ
@@ -231,4 +233,4 @@ def test_decoder_on_global_position_int_with_software_values(fields: dict) -> No
 def test_decoder_on_any_wire_values(packet: bytes, time: float) -> None:
     decoder = Decoder(FRAME, Rejects())
     (msg,) = mavlink.MAVLink(None).parse_buffer(packet)
-    check(decoder.decode(msg, time), decoder, msg, 0)
+    check(decoder.decode(msg, time), decoder, msg, 0, time)

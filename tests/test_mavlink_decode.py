@@ -7,6 +7,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from utm_predict import geo
+from utm_predict.airspace import AircraftClass
 from utm_predict.mavlink import Decoder, encode_adsb_vehicle, encode_global_position_int
 from utm_predict.rejects import Rejects
 
@@ -37,12 +38,12 @@ def test_adsb_vehicle_round_trip_mavlink2(decoder):
     assert (msg.heading, msg.hor_velocity, msg.ver_velocity) == (9000, 3600, -250)
 
     obs = decoder.decode(msg, 1767225600.5)
-    assert obs.aircraft_id == "A1B2C3" and obs.kind == "adsb"
-    assert obs.time == 1767225600.5
+    assert obs.aircraft_id == "A1B2C3" and obs.source == "adsb" and obs.aircraft_class is AircraftClass.UNKNOWN
+    assert obs.time == 1767225600.5 - 2  # when the receiver last heard it (tslc 2 s)
     np.testing.assert_allclose(obs.position, FRAME.to_enu(LAT, LON, ALT), atol=0.01)
     assert obs.position[2] == pytest.approx(ALT - FRAME.elevation_m)
     np.testing.assert_allclose(obs.velocity, [36.0, 0.0, -2.5], atol=1e-9)  # course 90°: due east, descending
-    assert obs.callsign == "N123AB" and obs.report_age_s == 2.0
+    assert obs.callsign == "N123AB"
     assert decoder.rejects.total == 0
 
 
@@ -60,7 +61,7 @@ def test_global_position_int_round_trip_mavlink1(decoder):
     assert msg.get_srcSystem() == 7
     assert (msg.vx, msg.vy, msg.vz) == (-200, 150, -325)  # NED cm/s: north, east, down
     obs = decoder.decode(msg, 5.0)
-    assert obs.aircraft_id == "sys7" and obs.kind == "uav"
+    assert obs.aircraft_id == "sys7" and obs.source == "own_uav" and obs.aircraft_class is AircraftClass.UAV
     np.testing.assert_allclose(obs.position, FRAME.to_enu(LAT, LON, ALT), atol=0.01)
     np.testing.assert_allclose(obs.velocity, [1.5, -2.0, 3.25])
 

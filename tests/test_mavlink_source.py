@@ -106,7 +106,9 @@ def test_truncated_tlog_ends_cleanly(tmp_path):
     assert rejects.counts == {"truncated": 1}
 
 
-def test_time_jumping_back_an_hour_is_skipped(tmp_path):
+def test_one_time_jumping_back_an_hour_is_skipped(tmp_path):
+    # The next record is back at the earlier time: a corrupt timestamp, not a new recording
+    # (tests/test_tlog_new_recording.py has those).
     good = packets(6)
     times = [T0, T0 + 1, T0 + 2, T0 + 2 - 3600, T0 + 0.5, T0 + 3]  # 0.5: a small reordering, kept
     write_tlog(tmp_path / "a.tlog", list(zip(good, times)))
@@ -115,6 +117,7 @@ def test_time_jumping_back_an_hour_is_skipped(tmp_path):
         got = [(t, msg.ICAO_address) for t, msg in source]
     assert got == [(T0, 1), (T0 + 1, 2), (T0 + 2, 3), (T0 + 0.5, 5), (T0 + 3, 6)]
     assert rejects.counts == {"time_backwards": 1}
+    assert source.new_recordings == 0
 
 
 def test_corrupt_time_leaping_ahead_is_skipped_but_a_real_gap_is_kept(tmp_path):

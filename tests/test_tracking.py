@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from utm_predict import config
+from utm_predict.airspace import AircraftClass, AirspaceRules
 from utm_predict.mavlink.decode import Observation
 from utm_predict.rejects import Rejects
 from utm_predict.tracking import TrackTable
@@ -16,12 +17,12 @@ T0 = 1_767_225_600.0
 
 def _table() -> tuple[TrackTable, Rejects]:
     rejects = Rejects()
-    return TrackTable(CFG.tracking, CFG.ground, rejects), rejects
+    return TrackTable(CFG.tracking, CFG.identity, AirspaceRules.from_config(CFG), rejects), rejects
 
 
 def _obs(t: float, position, velocity=None, aircraft_id: str = "A1B2C3") -> Observation:
     v = None if velocity is None else np.asarray(velocity, float)
-    return Observation(aircraft_id, T0 + t, np.asarray(position, float), v, "adsb")
+    return Observation(aircraft_id, T0 + t, np.asarray(position, float), v, "adsb", AircraftClass.UNKNOWN)
 
 
 START = np.array([-3000.0, 1000.0, 300.0])
@@ -60,7 +61,7 @@ def test_snapshot_is_a_complete_one_hertz_history_of_the_line() -> None:
     assert snap.complete.tolist() == [True]
     np.testing.assert_allclose(snap.positions[0], _line(14.7 - 10 + np.arange(11)), atol=0.5)
     np.testing.assert_allclose(snap.velocities[0], VELOCITY, atol=0.1)
-    assert not snap.on_ground[0]
+    assert not snap.airspace.on_ground[0]
 
 
 def test_young_track_is_incomplete_and_back_extrapolated() -> None:
@@ -145,13 +146,22 @@ def test_non_finite_report_is_rejected() -> None:
 
 
 def test_velocity_reports_settle_the_velocity_at_once() -> None:
-    with_velocity, _ = _table()
-    without, _ = _table()
-    for ti in (0.0, 1.0):
-        with_velocity.update(_obs(ti, _line(ti), VELOCITY))
-        without.update(_obs(ti, _line(ti)))
-    assert np.linalg.norm(with_velocity.track("A1B2C3").velocity - VELOCITY) < 1.0
-    assert np.linalg.norm(without.track("A1B2C3").velocity - VELOCITY) > 1.0
+    table, _ = _table()
+    table.update(_obs(0.0, _line(0.0), VELOCITY))
+    assert np.linalg.norm(table.track("A1B2C3").velocity - VELOCITY) < 1.0
+
+
+def test_a_fast_aircraft_without_velocity_reports_takes_its_velocity_from_its_first_positions() -> None:
+    """190 m/s, reports 2 s apart without velocity: each one is 380 m from where a track at rest expects it."""
+    table, rejects = _table()
+    fast = np.array([190.0, 0.0, 0.0])
+    for ti in (0.0, 2.0):
+        assert table.update(_obs(ti, START + ti * fast))
+    np.testing.assert_allclose(table.track("A1B2C3").velocity, fast, atol=0.2)
+    for ti in (4.0, 6.0):
+        assert table.update(_obs(ti, START + ti * fast))
+    assert rejects.total == 0
+    np.testing.assert_allclose(table.track("A1B2C3").position, START + 6.0 * fast, atol=1.0)
 
 
 def test_on_ground_needs_both_slow_and_low() -> None:
@@ -162,7 +172,8 @@ def test_on_ground_needs_both_slow_and_low() -> None:
         for name, (p, v) in cases.items():
             table.update(_obs(ti, np.asarray(p) + ti * np.asarray(v), v, aircraft_id=name))
     snap = table.snapshot(T0 + 1.0)
-    assert dict(zip(snap.ids, snap.on_ground.tolist())) == {"HOVER1": False, "TAXI01": True, "TKOFF1": False}
+    assert dict(zip(snap.ids, snap.airspace.on_ground.tolist())) == {"HOVER1": False, "TAXI01": True,
+                                                                      "TKOFF1": False}
 
 
 def test_snapshot_stacks_a_thousand_tracks() -> None:

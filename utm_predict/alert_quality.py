@@ -1,15 +1,14 @@
 """How good the alerts of a run were, judged against the positions the aircraft really flew.
 
-The truth is the recorded tlog itself: every report is decoded into the
-daemon's ENU frame and kept once per aircraft per whole second (the last
-report of that second). At each second, every pair of aircraft present is
-compared; a pair inside both `separation.horizontal_m` and
-`separation.vertical_m` is losing separation, and consecutive such seconds of
-one pair are one loss of separation episode. Pairs with both aircraft on the
-ground, or one on the ground and the other at field level (a take-off or
-landing roll past a holding aircraft), are left out everywhere, as the daemon
-leaves them out: they are never an episode, and an alert about them is a
-false one.
+The truth is the recorded tlog itself: every report is decoded by the
+daemon's own decoder into its ENU frame and kept once per aircraft per whole
+second (the last report of that second). At each second, every pair of
+aircraft present is compared; a pair inside both minima of its class pair is
+losing separation, and consecutive such seconds of one pair are one loss of
+separation episode. Who is on the ground, which pairs can never conflict,
+the minima of each pair and which tracks are one aircraft are decided by
+`airspace.AirspaceRules`, the daemon's own rules: a pair the daemon leaves
+out is never an episode, and an alert about it is a false one.
 
     detection rate   share of episodes with a raised alert for the pair before
                      the episode's first second, not cleared by then
@@ -29,12 +28,14 @@ from pathlib import Path
 
 import numpy as np
 
-from utm_predict import geo
+from utm_predict import airspace
+from utm_predict.airspace import AircraftClass, AirspaceRules, AirspaceState
 from utm_predict.alerts import AlertEvent
 from utm_predict.config import Config
 from utm_predict.mavlink.decode import Decoder
 from utm_predict.mavlink.source import TlogSource
 from utm_predict.rejects import Rejects
+from utm_predict.tracking import PAIR_START_GRACE_S
 
 FALSE_ALERT_MARGIN = 1.5
 # Pair-seconds compared in one vectorised block: bounds memory on long, busy logs.
@@ -147,8 +148,8 @@ class Truth:
     second: np.ndarray  # (N,) int64
     aircraft: np.ndarray  # (N,) int64 index into ids
     position: np.ndarray  # (N, 3) m ENU
-    on_ground: np.ndarray  # (N,) bool
-    at_field_level: np.ndarray  # (N,) bool, below ground.max_height_m at any speed
+    state: AirspaceState  # of each row: on the ground, manned, manned at field level
+    fused: dict[str, str]  # id of a second source's track → the aircraft it was folded into
 
 
 def score(cfg: Config, alerts: str | Path | Iterable[Mapping | AlertEvent], truth: str | Path | Truth) -> AlertScore:
@@ -163,7 +164,7 @@ def score(cfg: Config, alerts: str | Path | Iterable[Mapping | AlertEvent], trut
     n_ids = len(truth.ids)
     near_seconds = _seconds_by_pair(code, second)
 
-    raised = _alert_intervals(_events(alerts))
+    raised = _alert_intervals(_events(alerts), truth.fused)
     scored_alerts = []
     for pair, time, cleared_at in raised:
         known = pair[0] in truth.index and pair[1] in truth.index
@@ -181,65 +182,120 @@ def score(cfg: Config, alerts: str | Path | Iterable[Mapping | AlertEvent], trut
         active = [t for p, t, cleared in raised if p == pair and t < start and (cleared is None or cleared > start)]
         episodes.append(Episode(pair, float(start), float(end), max(active) if active else None))
 
-    flight_hours = float(np.count_nonzero(~truth.on_ground)) / 3600.0
+    flight_hours = float(np.count_nonzero(~truth.state.on_ground)) / 3600.0
     return AlertScore(tuple(episodes), tuple(scored_alerts), flight_hours, float(cfg.lookahead_s))
 
 
 def read_truth(cfg: Config, tlog_path: str | Path) -> Truth:
     """The positions recorded in `tlog_path`, once per aircraft per second, in `cfg`'s frame."""
-    frame = geo.LocalFrame(cfg.reference.lat, cfg.reference.lon, cfg.reference.elevation_m)
     rejects = Rejects()
-    decoder = Decoder(frame, rejects)
-    names, seconds, positions, speeds = [], [], [], []
+    decoder = Decoder.from_config(cfg, rejects)
+    folded_into = {folded: kept for kept, folded in cfg.identity.same_aircraft}
+    names, seconds, positions, velocities, reported, heights_above_takeoff = [], [], [], [], [], []
+    class_of, source_of = {}, {}
     with TlogSource(tlog_path, rejects) as source:
         for time, msg in source:
             obs = decoder.decode(msg, time)
             if obs is None:
                 continue
-            names.append(obs.aircraft_id)
+            name = folded_into.get(obs.aircraft_id, obs.aircraft_id)
+            if name == obs.aircraft_id:
+                class_of[name], source_of[name] = obs.aircraft_class, obs.source
+            names.append(name)
             seconds.append(math.floor(obs.time))
             positions.append(obs.position)
-            speeds.append(math.nan if obs.velocity is None else float(np.linalg.norm(obs.velocity)))
+            velocities.append((math.nan,) * 3 if obs.velocity is None else obs.velocity)
+            reported.append(obs.reported_on_ground)
+            heights_above_takeoff.append(obs.height_above_takeoff_m)
+    for name in names:  # an id only ever heard under a mapping still needs a class
+        class_of.setdefault(name, AircraftClass.UNKNOWN)
+        source_of.setdefault(name, "adsb")
     ids = sorted(set(names))
     index = {a: i for i, a in enumerate(ids)}
     aircraft = np.array([index[a] for a in names], dtype=np.int64)
     second = np.array(seconds, dtype=np.int64)
     position = np.array(positions, dtype=float).reshape(-1, 3)
-    speed = np.array(speeds, dtype=float)
+    velocity = np.array(velocities, dtype=float).reshape(-1, 3)
+    reported_on_ground = np.array(reported, dtype=bool)
+    height_above_takeoff = np.array(heights_above_takeoff, dtype=float)
 
     # Per aircraft, the last report of each second (a stable sort keeps file order within a second).
     order = np.lexsort((second, aircraft))
-    aircraft, second, position, speed = aircraft[order], second[order], position[order], speed[order]
+    columns = (aircraft, second, position, velocity, reported_on_ground, height_above_takeoff)
+    columns = tuple(c[order] for c in columns)
+    aircraft, second = columns[0], columns[1]
     last_of_second = np.r_[(aircraft[1:] != aircraft[:-1]) | (second[1:] != second[:-1]), True][:len(aircraft)]
-    aircraft, second, position, speed = (a[last_of_second] for a in (aircraft, second, position, speed))
-    speed = np.where(np.isnan(speed), _speed_from_positions(aircraft, second, position), speed)
+    aircraft, second, position, velocity, reported_on_ground, height_above_takeoff = (
+        c[last_of_second] for c in columns)
+    velocity = np.where(np.isnan(velocity), _velocity_from_positions(aircraft, second, position), velocity)
+
+    fused = _one_aircraft(cfg, ids, class_of, source_of, aircraft, second, position, velocity)
+    keep = ~np.isin(aircraft, [index[a] for a in fused])
+    aircraft, second, position, velocity, reported_on_ground, height_above_takeoff = (
+        c[keep] for c in (aircraft, second, position, velocity, reported_on_ground, height_above_takeoff))
+
     # An unknown speed (a lone report without velocity) counts as airborne, so the pair is judged.
-    at_field_level = position[:, 2] < cfg.ground.max_height_m
-    on_ground = (speed < cfg.ground.max_speed_ms) & at_field_level
-
+    rules = AirspaceRules.from_config(cfg)
+    state = rules.state([class_of[ids[a]] for a in aircraft.tolist()], position[:, 2],
+                        np.linalg.norm(velocity, axis=1), reported_on_ground, height_above_takeoff)
     order = np.lexsort((aircraft, second))
-    return Truth(ids, index, second[order], aircraft[order], position[order], on_ground[order],
-                  at_field_level[order])
+    return Truth(ids, index, second[order], aircraft[order], position[order],
+                 AirspaceState(*(getattr(state, f)[order] for f in ("on_ground", "manned_at_field_level",
+                                                                    "manned"))), fused)
 
 
-def _speed_from_positions(aircraft: np.ndarray, second: np.ndarray, position: np.ndarray) -> np.ndarray:
-    """Per row (sorted by aircraft, second): speed from the previous report of the aircraft, else the next."""
-    same = aircraft[1:] == aircraft[:-1]
-    step = np.linalg.norm(np.diff(position, axis=0), axis=1) / np.maximum(np.diff(second), 1)
+def _one_aircraft(cfg: Config, ids: list[str], class_of: dict, source_of: dict, aircraft: np.ndarray,
+                  second: np.ndarray, position: np.ndarray, velocity: np.ndarray) -> dict[str, str]:
+    """Rule 5 on the recording: folded id → kept id for the pairs the daemon fuses automatically.
+
+    A pair is one aircraft when it is together from its first common second (no later than
+    PAIR_START_GRACE_S after the younger one began) for identity.fuse_after_s.
+    """
+    if not cfg.identity.auto_fuse:
+        return {}
+    candidates = [k for k, a in enumerate(ids) if airspace.may_fuse(class_of[a])]
+    rows = {k: np.flatnonzero(aircraft == k) for k in candidates}
+    fused: dict[str, str] = {}
+    for n, i in enumerate(candidates):
+        for j in candidates[n + 1:]:
+            a, b = ids[i], ids[j]
+            if a in fused or b in fused or not airspace.may_be_one_aircraft(
+                    source_of[a], class_of[a], source_of[b], class_of[b]):
+                continue
+            common, ri, rj = np.intersect1d(second[rows[i]], second[rows[j]], return_indices=True)
+            began = max(second[rows[i]][0], second[rows[j]][0])
+            if len(common) == 0 or common[0] - began > PAIR_START_GRACE_S:
+                continue
+            ri, rj = rows[i][ri], rows[j][rj]
+            together = airspace.together(cfg.identity, position[ri] - position[rj], velocity[ri] - velocity[rj])
+            run = np.argmin(together) if not together.all() else len(together)  # together from the start
+            consecutive = np.all(np.diff(common[:run]) == 1)
+            if run and consecutive and common[run - 1] - common[0] >= cfg.identity.fuse_after_s:
+                kept, folded = sorted((a, b), key=lambda x: (airspace.SOURCE_PRIORITY.get(source_of[x], 9), x))
+                fused[folded] = kept
+    return fused
+
+
+def _velocity_from_positions(aircraft: np.ndarray, second: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """Per row (sorted by aircraft, second): (N, 3) velocity from the previous report of the
+    aircraft, else the next; NaN for a lone report."""
+    same = (aircraft[1:] == aircraft[:-1])[:, None]
+    step = np.diff(position, axis=0) / np.maximum(np.diff(second), 1)[:, None]
     step = np.where(same, step, np.nan)
-    before, after = np.r_[np.nan, step], np.r_[step, np.nan]
+    nothing = np.full((1, 3), np.nan)
+    before, after = np.r_[nothing, step], np.r_[step, nothing]
     return np.where(np.isnan(before), after, before)
 
 
 def _near_pair_seconds(cfg: Config, truth: Truth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(pair code, second, inside both thresholds) of every pair-second within the false-alert
-    margin and not runway traffic, sorted by (pair code, second).
+    """(pair code, second, inside both minima) of every pair-second within the false-alert
+    margin of its minima and able to conflict, sorted by (pair code, second).
 
     Pair code: i * len(ids) + j with i < j, the aircraft indices (so ids[i] < ids[j]).
     """
     n = len(truth.second)
     n_ids = len(truth.ids)
-    h_sep, v_sep = cfg.separation.horizontal_m, cfg.separation.vertical_m
+    rules = AirspaceRules.from_config(cfg)
     # Rows after each row within its second: the partners it is paired with.
     group_end = np.searchsorted(truth.second, truth.second, side="right")
     partners = group_end - np.arange(n) - 1
@@ -255,25 +311,19 @@ def _near_pair_seconds(cfg: Config, truth: Truth) -> tuple[np.ndarray, np.ndarra
         gap = truth.position[first] - truth.position[second_row]
         horizontal = np.hypot(gap[:, 0], gap[:, 1])
         vertical = np.abs(gap[:, 2])
+        h_sep, v_sep = rules.minima(truth.state, first, second_row)
         near = ((horizontal < FALSE_ALERT_MARGIN * h_sep) & (vertical < FALSE_ALERT_MARGIN * v_sep)
-                & ~_runway_traffic(truth, first, second_row))
+                & rules.may_conflict(truth.state, first, second_row))
         first, second_row = first[near], second_row[near]
         codes.append(truth.aircraft[first] * n_ids + truth.aircraft[second_row])
         seconds.append(truth.second[first])
-        losing.append((horizontal[near] < h_sep) & (vertical[near] < v_sep))
+        losing.append((horizontal[near] < h_sep[near]) & (vertical[near] < v_sep[near]))
     if not codes:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty, np.zeros(0, dtype=bool)
     code, second, los = np.concatenate(codes), np.concatenate(seconds), np.concatenate(losing)
     order = np.lexsort((second, code))
     return code[order], second[order], los[order]
-
-
-def _runway_traffic(truth: Truth, first: np.ndarray, second: np.ndarray) -> np.ndarray:
-    """The daemon's rule (conflict.ConflictDetector): an aircraft on the ground and one at field
-    level (parked, taxiing, or on a take-off or landing roll) are not an airborne encounter."""
-    return ((truth.on_ground[first] & truth.at_field_level[second])
-            | (truth.at_field_level[first] & truth.on_ground[second]))
 
 
 def _seconds_by_pair(code: np.ndarray, second: np.ndarray) -> dict[int, np.ndarray]:
@@ -320,12 +370,13 @@ def _events(alerts: str | Path | Iterable[Mapping | AlertEvent]) -> list[tuple[f
     return events
 
 
-def _alert_intervals(events: list[tuple[float, str, tuple[str, str]]]
+def _alert_intervals(events: list[tuple[float, str, tuple[str, str]]], fused: Mapping[str, str]
                      ) -> list[tuple[tuple[str, str], float, float | None]]:
-    """(pair, raise time, clear time or None) of every raised alert."""
+    """(pair, raise time, clear time or None) of every raised alert, a folded id read as its aircraft."""
     open_at: dict[tuple[str, str], int] = {}
     intervals: list[list] = []
     for time, event, pair in events:
+        pair = tuple(sorted(fused.get(a, a) for a in pair))
         if event == "raised":
             open_at[pair] = len(intervals)
             intervals.append([pair, time, None])

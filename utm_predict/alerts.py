@@ -1,11 +1,14 @@
 """Alert lifecycle (raised, updated, cleared) and the sinks that record it.
 
-A pair's alert is raised when it has qualified for a level for
-`hysteresis.raise_after_s` (at once for a loss of separation now). Its level rises
-at once; it falls, and the alert clears, only after the pair has stayed below
-for `hysteresis.clear_after_s`. Clearing also needs the probability to fall
-under the first level's threshold times `clear_probability_factor`, so a pair
-hovering at a threshold keeps one alert instead of flapping.
+A pair meets a level when the share of its sample pairs whose first loss of
+separation comes within that level's `max_time_to_los_s` reaches the level's
+`min_probability` (`Conflict.probability_within`). Its alert is raised when it
+has met the first level for `hysteresis.raise_after_s` (at once for a loss of
+separation now). Its level rises at once; it falls, and the alert clears, only
+after the pair has stayed below for `hysteresis.clear_after_s`. Clearing also
+needs the first level's probability to fall under its threshold times
+`clear_probability_factor`, so a pair hovering at a threshold keeps one alert
+instead of flapping.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import json
 import logging
 import sys
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Protocol
 
 from utm_predict.config import AlertLevel, Hysteresis
@@ -26,7 +29,14 @@ log = logging.getLogger("utm_predict.alerts")
 
 @dataclass(frozen=True)
 class AlertEvent:
-    """One alert event. Its figures are those of the pair's latest conflict."""
+    """One alert event. Its figures are those of the pair's latest conflict.
+
+    probability: the share of sample pairs losing separation within the horizon of the
+    level the alert is at (of the first level for a cleared alert). time_to_los_s: the
+    median first-loss second over the sample pairs that lose separation;
+    earliest_time_to_los_s: the earliest. classes: the two aircraft's classes, in the
+    order of `aircraft`.
+    """
 
     time: float  # message time, Unix s
     event: str  # raised | updated | cleared
@@ -34,11 +44,13 @@ class AlertEvent:
     aircraft: tuple[str, str]  # sorted
     probability: float
     time_to_los_s: float
+    earliest_time_to_los_s: float
     min_horizontal_m: float
     min_vertical_m: float
     predictor: str
     current_los: bool
     alert_id: str
+    classes: tuple[str, str]
 
     def to_dict(self) -> dict:
         return {
@@ -48,11 +60,13 @@ class AlertEvent:
             "aircraft": list(self.aircraft),
             "probability": round(self.probability, 3),
             "time_to_los_s": self.time_to_los_s,
+            "earliest_time_to_los_s": self.earliest_time_to_los_s,
             "min_horizontal_m": round(self.min_horizontal_m, 1),
             "min_vertical_m": round(self.min_vertical_m, 1),
             "predictor": self.predictor,
             "current_los": self.current_los,
             "alert_id": self.alert_id,
+            "classes": list(self.classes),
         }
 
     def to_json(self) -> str:
@@ -107,9 +121,10 @@ class LogSink:
         a, b = event.aircraft
         self.logger.log(
             logging.INFO if event.event == "cleared" else logging.WARNING,
-            "conflict %s %s: %s–%s p=%.2f, %s, closest %.0f m / %.0f m (%s, %s)",
-            event.level, event.event, a, b, event.probability,
-            "separation lost now" if event.current_los else f"loss in {event.time_to_los_s:.0f} s",
+            "conflict %s %s: %s (%s)–%s (%s) p=%.2f, %s, closest %.0f m / %.0f m (%s, %s)",
+            event.level, event.event, a, event.classes[0], b, event.classes[1], event.probability,
+            "separation lost now" if event.current_los else
+            f"loss in {event.time_to_los_s:.0f} s (earliest {event.earliest_time_to_los_s:.0f} s)",
             event.min_horizontal_m, event.min_vertical_m, event.predictor, event.alert_id)
 
     def close(self) -> None:
@@ -119,13 +134,15 @@ class LogSink:
 class _Alert:
     """The live episode of one pair."""
 
-    __slots__ = ("alert_id", "level", "conflict", "predictor", "below_since", "released_since")
+    __slots__ = ("alert_id", "level", "conflict", "predictor", "classes", "below_since", "released_since")
 
-    def __init__(self, alert_id: str, level: int, conflict: Conflict, predictor: str) -> None:
+    def __init__(self, alert_id: str, level: int, conflict: Conflict, predictor: str,
+                 classes: tuple[str, str]) -> None:
         self.alert_id = alert_id
         self.level = level  # index into the manager's levels
         self.conflict = conflict  # latest seen
         self.predictor = predictor
+        self.classes = classes
         self.below_since: float | None = None  # under the current level since
         self.released_since: float | None = None  # under the clearing threshold (or absent) since
 
@@ -138,6 +155,7 @@ class AlertManager:
         self.hysteresis = hysteresis
         self.sinks = list(sinks)
         self._clear_below = levels[0].min_probability * hysteresis.clear_probability_factor
+        self._first_horizon_s = levels[0].max_time_to_los_s
         self._alerts: dict[tuple[str, str], _Alert] = {}
         self._qualifying_since: dict[tuple[str, str], float] = {}  # pairs without an alert yet
 
@@ -152,14 +170,19 @@ class AlertManager:
             return len(self.levels) - 1
         for k in range(len(self.levels) - 1, -1, -1):
             level = self.levels[k]
-            if conflict.probability >= level.min_probability and conflict.time_to_los_s <= level.max_time_to_los_s:
+            if conflict.probability_within(level.max_time_to_los_s) >= level.min_probability:
                 return k
         return -1
 
     def update(self, now: float, conflicts: list[Conflict],
-               predictor_of: Callable[[str], str] | Mapping[str, str]) -> list[AlertEvent]:
-        """Advance every pair's alert to `now`; emits and returns the events, sorted by pair."""
+               predictor_of: Callable[[str], str] | Mapping[str, str],
+               class_of: Mapping[str, str] | None = None) -> list[AlertEvent]:
+        """Advance every pair's alert to `now`; emits and returns the events, sorted by pair.
+
+        predictor_of: aircraft id → the predictor of its samples; class_of: aircraft id → its class.
+        """
         name_of = predictor_of.__getitem__ if isinstance(predictor_of, Mapping) else predictor_of
+        class_of = class_of or {}
         current = {c.aircraft: c for c in conflicts}
         hold = self.hysteresis.clear_after_s
         events = []
@@ -175,21 +198,19 @@ class AlertManager:
                 since = self._qualifying_since.setdefault(pair, now)
                 if conflict.current_los or now - since >= self.hysteresis.raise_after_s:
                     del self._qualifying_since[pair]
-                    alert = _Alert(_alert_id(pair, now), target, conflict, predictor)
+                    classes = (class_of.get(pair[0], "unknown"), class_of.get(pair[1], "unknown"))
+                    alert = _Alert(_alert_id(pair, now), target, conflict, predictor, classes)
                     self._alerts[pair] = alert
                     self._emit(events, now, "raised", alert)
                 continue
             if conflict is not None:
                 alert.conflict, alert.predictor = conflict, predictor
 
-            if conflict is None or conflict.probability < self._clear_below:
+            if conflict is None or conflict.probability_within(self._first_horizon_s) < self._clear_below:
                 alert.released_since = now if alert.released_since is None else alert.released_since
                 if now - alert.released_since >= hold:
                     del self._alerts[pair]
-                    # A cleared alert reports the pair as it is now, not its last conflict.
-                    alert.conflict = replace(alert.conflict, current_los=False,
-                                             probability=0.0 if conflict is None else conflict.probability)
-                    self._emit(events, now, "cleared", alert)
+                    self._emit(events, now, "cleared", alert, cleared_by=conflict)
                     continue
             else:
                 alert.released_since = None
@@ -207,6 +228,14 @@ class AlertManager:
                     self._emit(events, now, "updated", alert)
         return events
 
+    def clear_all(self, now: float) -> list[AlertEvent]:
+        """Clear every live alert at once (the input they were about has ended); returns the events."""
+        events = []
+        for pair in sorted(self._alerts):
+            self._emit(events, now, "cleared", self._alerts.pop(pair))
+        self._qualifying_since.clear()
+        return events
+
     def close(self, now: float) -> None:
         """On shutdown: live alerts stay as last reported; the sinks are flushed and closed."""
         if self._alerts:
@@ -214,11 +243,23 @@ class AlertManager:
         for sink in self.sinks:
             sink.close()
 
-    def _emit(self, events: list[AlertEvent], now: float, kind: str, alert: _Alert) -> None:
-        """Hand the event to every sink as soon as it happens, and collect it."""
+    def _emit(self, events: list[AlertEvent], now: float, kind: str, alert: _Alert,
+              cleared_by: Conflict | None = None) -> None:
+        """Hand the event to every sink as soon as it happens, and collect it.
+
+        A cleared alert reports the pair as it is now (`cleared_by`, None when no loss is
+        predicted at all), not its last conflict.
+        """
         c = alert.conflict
-        event = AlertEvent(now, kind, self.levels[alert.level].name, c.aircraft, c.probability, c.time_to_los_s,
-                           c.min_horizontal_m, c.min_vertical_m, alert.predictor, c.current_los, alert.alert_id)
+        if kind == "cleared":
+            probability = 0.0 if cleared_by is None else cleared_by.probability_within(self._first_horizon_s)
+            current_los = False
+        else:
+            probability = c.probability_within(self.levels[alert.level].max_time_to_los_s)
+            current_los = c.current_los
+        event = AlertEvent(now, kind, self.levels[alert.level].name, c.aircraft, probability, c.time_to_los_s,
+                           c.earliest_time_to_los_s, c.min_horizontal_m, c.min_vertical_m, alert.predictor,
+                           current_los, alert.alert_id, alert.classes)
         for sink in self.sinks:
             sink.emit(event)
         events.append(event)

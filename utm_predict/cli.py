@@ -24,7 +24,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="monitor a live MAVLink link")
-    p.add_argument("--connect", metavar="URL", help="pymavlink connection string (config: connect)")
+    p.add_argument("--connect", action="append", metavar="URL",
+                   help="pymavlink connection string; repeat it to read several links at once (config: connect)")
     _config_args(p)
     p.add_argument("--metrics-port", type=int, metavar="PORT",
                    help="serve Prometheus metrics at http://127.0.0.1:PORT/metrics "

@@ -26,6 +26,7 @@ class Reference:
     lat: float
     lon: float
     elevation_m: float
+    geoid_height_m: float  # WGS84 ellipsoid height of mean sea level at the reference
 
 
 @dataclass(frozen=True)
@@ -52,12 +53,25 @@ class Hysteresis:
 class Ground:
     max_speed_ms: float
     max_height_m: float
+    rotorcraft_max_speed_ms: float
+
+
+@dataclass(frozen=True)
+class Identity:
+    same_aircraft: tuple[tuple[str, str], ...]  # (kept id, id folded into it)
+    auto_fuse: bool
+    fuse_horizontal_m: float
+    fuse_vertical_m: float
+    fuse_speed_ms: float
+    fuse_after_s: float
 
 
 @dataclass(frozen=True)
 class Tracking:
     drop_after_s: float
     gate_speed_ms: float
+    max_report_age_s: float
+    min_height_m: float
     measurement_noise_horizontal_m: float
     measurement_noise_vertical_m: float
     process_noise_horizontal_ms2: float
@@ -85,7 +99,7 @@ class Metrics:
 @dataclass(frozen=True)
 class Config:
     reference: Reference
-    connect: str
+    connect: tuple[str, ...]
     alerts: str
     predictor: str
     checkpoint: str | None
@@ -94,9 +108,11 @@ class Config:
     cycle_s: float
     lookahead_s: float
     separation: Separation
+    separation_uas: Separation
     alert_levels: tuple[AlertLevel, ...]
     hysteresis: Hysteresis
     ground: Ground
+    identity: Identity
     tracking: Tracking
     wind: Wind
     log_level: str
@@ -208,6 +224,53 @@ def _string(value: Any, key: str) -> str:
     return value
 
 
+def _separation(value: Any, key: str) -> Separation:
+    return Separation(_number(value["horizontal_m"], f"{key}.horizontal_m", 0.0, low_open=True),
+                      _number(value["vertical_m"], f"{key}.vertical_m", 0.0, low_open=True))
+
+
+def _connections(value: Any) -> tuple[str, ...]:
+    """One connection string or a non-empty list of them."""
+    if isinstance(value, str):
+        return (_string(value, "connect"),)
+    if not isinstance(value, (list, tuple)) or not value:
+        raise ConfigError(f"config key 'connect' must be a connection string or a non-empty list of them, "
+                          f"got {value!r}")
+    return tuple(_string(v, f"connect[{i}]") for i, v in enumerate(value))
+
+
+def _identity(m: dict[str, Any]) -> Identity:
+    pairs = m["same_aircraft"]
+    if not isinstance(pairs, list):
+        raise ConfigError(f"config key 'identity.same_aircraft' must be a list of id pairs, got {pairs!r}")
+    same = []
+    for i, pair in enumerate(pairs):
+        if not isinstance(pair, list) or len(pair) != 2 or pair[0] == pair[1]:
+            raise ConfigError(f"config key 'identity.same_aircraft[{i}]' must be two different aircraft ids, "
+                              f"e.g. [sys1, AE2F02], got {pair!r}")
+        same.append(tuple(_aircraft_id(a, f"identity.same_aircraft[{i}]") for a in pair))
+    folded = [b for _, b in same]
+    if len(set(folded)) != len(folded) or set(folded) & {a for a, _ in same}:
+        raise ConfigError("config key 'identity.same_aircraft': an id may be folded into one other id only, "
+                          "and a kept id cannot itself be folded")
+    return Identity(
+        tuple(same),
+        _boolean(m["auto_fuse"], "identity.auto_fuse"),
+        _number(m["fuse_horizontal_m"], "identity.fuse_horizontal_m", 0.0),
+        _number(m["fuse_vertical_m"], "identity.fuse_vertical_m", 0.0),
+        _number(m["fuse_speed_ms"], "identity.fuse_speed_ms", 0.0),
+        _number(m["fuse_after_s"], "identity.fuse_after_s", 0.0),
+    )
+
+
+def _aircraft_id(value: Any, key: str) -> str:
+    """ICAO addresses are written as 6 upper-case hex digits; YAML may read one as a number."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = str(value)
+    value = _string(value, key)
+    return value.upper() if len(value) == 6 and all(c in "0123456789abcdefABCDEF" for c in value) else value
+
+
 def from_mapping(m: dict[str, Any]) -> Config:
     ref = m["reference"]
     predictor = _string(m["predictor"], "predictor")
@@ -233,7 +296,7 @@ def from_mapping(m: dict[str, Any]) -> Config:
             _number(lv["max_time_to_los_s"], f"{key}.max_time_to_los_s", 0.0),
         ))
     lookahead = _number(m["lookahead_s"], "lookahead_s", 0.0, 120.0, low_open=True)
-    s, h, g, t, w = m["separation"], m["hysteresis"], m["ground"], m["tracking"], m["wind"]
+    h, g, t, w = m["hysteresis"], m["ground"], m["tracking"], m["wind"]
     c, mx = m["collision_output"], m["metrics"]
     if mx["port"] is not None and (isinstance(mx["port"], bool) or not isinstance(mx["port"], int)
                                    or not 1 <= mx["port"] <= 65535):
@@ -243,8 +306,9 @@ def from_mapping(m: dict[str, Any]) -> Config:
             _number(ref["lat"], "reference.lat", -90.0, 90.0),
             _number(ref["lon"], "reference.lon", -180.0, 180.0),
             _number(ref["elevation_m"], "reference.elevation_m", -500.0, 9000.0),
+            _number(ref["geoid_height_m"], "reference.geoid_height_m", -120.0, 100.0),
         ),
-        connect=_string(m["connect"], "connect"),
+        connect=_connections(m["connect"]),
         alerts=_string(m["alerts"], "alerts"),
         predictor=predictor,
         checkpoint=checkpoint,
@@ -252,10 +316,8 @@ def from_mapping(m: dict[str, Any]) -> Config:
         seed=_integer(m["seed"], "seed", 0),
         cycle_s=_number(m["cycle_s"], "cycle_s", 0.0, 60.0, low_open=True),
         lookahead_s=lookahead,
-        separation=Separation(
-            _number(s["horizontal_m"], "separation.horizontal_m", 0.0, low_open=True),
-            _number(s["vertical_m"], "separation.vertical_m", 0.0, low_open=True),
-        ),
+        separation=_separation(m["separation"], "separation"),
+        separation_uas=_separation(m["separation_uas"], "separation_uas"),
         alert_levels=tuple(levels),
         hysteresis=Hysteresis(
             _number(h["clear_probability_factor"], "hysteresis.clear_probability_factor", 0.0, 1.0),
@@ -265,10 +327,14 @@ def from_mapping(m: dict[str, Any]) -> Config:
         ground=Ground(
             _number(g["max_speed_ms"], "ground.max_speed_ms", 0.0),
             _number(g["max_height_m"], "ground.max_height_m"),
+            _number(g["rotorcraft_max_speed_ms"], "ground.rotorcraft_max_speed_ms", 0.0),
         ),
+        identity=_identity(m["identity"]),
         tracking=Tracking(
             _number(t["drop_after_s"], "tracking.drop_after_s", 0.0, low_open=True),
             _number(t["gate_speed_ms"], "tracking.gate_speed_ms", 0.0, low_open=True),
+            _number(t["max_report_age_s"], "tracking.max_report_age_s", 0.0),
+            _number(t["min_height_m"], "tracking.min_height_m", high=0.0),
             _number(t["measurement_noise_horizontal_m"], "tracking.measurement_noise_horizontal_m", 0.0, low_open=True),
             _number(t["measurement_noise_vertical_m"], "tracking.measurement_noise_vertical_m", 0.0, low_open=True),
             _number(t["process_noise_horizontal_ms2"], "tracking.process_noise_horizontal_ms2", 0.0, low_open=True),

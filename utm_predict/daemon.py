@@ -20,12 +20,14 @@ from pathlib import Path
 import numpy as np
 
 from utm_predict import geo
+from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.alerts import AlertEvent, AlertManager, JsonlSink, LogSink
 from utm_predict.config import Config
 from utm_predict.conflict import Conflict, ConflictDetector
 from utm_predict.mavlink import collision
 from utm_predict.mavlink.decode import Decoder
 from utm_predict.mavlink.source import open_source
+from utm_predict.mavlink.tlog import MAX_BACKSTEP_S
 from utm_predict.metrics import MetricsServer
 from utm_predict.predict.base import PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
@@ -76,29 +78,35 @@ class CyclePrediction:
     ids: list[str]
     positions_m: np.ndarray  # (N, 3) ENU now
     samples_m: np.ndarray  # (N, S, 120, 3) ENU at t+1 … t+120 s
-    on_ground: np.ndarray  # (N,) bool
-    at_field_level: np.ndarray  # (N,) bool
+    airspace: AirspaceState  # who is on the ground, who is manned
+    pending: np.ndarray  # (P, 2) index pairs that may be one aircraft: never compared
     predictor_of: dict[str, str]  # aircraft → the predictor that produced its samples
+    class_of: dict[str, str]  # aircraft → its class
 
 
 class AlertPipeline:
-    """Conflict detection and the alert lifecycle for one config's separation, alert levels and hysteresis."""
+    """Conflict detection and the alert lifecycle for one config's separation minima, alert levels
+    and hysteresis (who is on the ground is the daemon's, from its own config)."""
 
     def __init__(self, cfg: Config, sinks: list) -> None:
-        self.detector = ConflictDetector(cfg.separation, cfg.lookahead_s)
+        self.detector = ConflictDetector(AirspaceRules.from_config(cfg),
+                                         cfg.lookahead_s)
         self.alerts = AlertManager(cfg.alert_levels, cfg.hysteresis, sinks)
         self.events = Counter()
         # Pipelines with equal keys find the same conflicts in a cycle.
-        self.detection_key = (cfg.separation, cfg.lookahead_s)
+        self.detection_key = (cfg.separation, cfg.separation_uas, cfg.lookahead_s)
 
     def detect(self, prediction: CyclePrediction | None) -> list[Conflict]:
         if prediction is None:
             return []
         return self.detector.detect(prediction.ids, prediction.positions_m, prediction.samples_m,
-                                    prediction.on_ground, prediction.at_field_level)
+                                    prediction.airspace, prediction.pending)
 
     def update(self, now: float, conflicts: list[Conflict], prediction: CyclePrediction | None) -> list[AlertEvent]:
-        events = self.alerts.update(now, conflicts, {} if prediction is None else prediction.predictor_of)
+        if prediction is None:
+            events = self.alerts.update(now, conflicts, {})
+        else:
+            events = self.alerts.update(now, conflicts, prediction.predictor_of, prediction.class_of)
         self.events.update(event.event for event in events)
         return events
 
@@ -112,8 +120,9 @@ class Daemon:
         self.frame = geo.LocalFrame(cfg.reference.lat, cfg.reference.lon, cfg.reference.elevation_m)
         self.frame_map = geo.FrameMap.between(self.frame, geo.KBTP_RUNWAY_FRAME)
         self.predictor = GuardedPredictor(*self._usable(predictor))
-        self.decoder = Decoder(self.frame, self.rejects)
-        self.tracks = TrackTable(cfg.tracking, cfg.ground, self.rejects)
+        self.decoder = Decoder.from_config(cfg, self.rejects)
+        self.rules = AirspaceRules.from_config(cfg)
+        self.tracks = TrackTable(cfg.tracking, cfg.identity, self.rules, self.rejects)
         self.pipeline = AlertPipeline(cfg, sinks)
         # Further settings alerting on the same predictions: one replay compares many.
         self.extra_pipelines: list[AlertPipeline] = []
@@ -126,6 +135,7 @@ class Daemon:
         self.aircraft_seen: set[str] = set()
         self.cycle_stats = CycleStats()
         self.predictions = Counter()  # aircraft-cycles predicted, by predictor
+        self.recordings = 1  # a replay's message time jumping back starts another
 
     def _usable(self, predictor: Predictor):
         """The predictor and its trusted domain, or constant velocity where the model cannot apply."""
@@ -140,8 +150,9 @@ class Daemon:
             return ConstantVelocityPredictor(), None
         return predictor, domain
 
-    def handle(self, time: float, msg) -> None:
-        """One message (or None, a heartbeat of the live clock) at message time `time`."""
+    def handle(self, time: float, msg, link: int = 0) -> None:
+        """One message (or None, a heartbeat of the live clock) at message time `time`, from
+        input link number `link` (0-based)."""
         self.advance(time)
         if msg is None:
             return
@@ -153,14 +164,16 @@ class Daemon:
             if wind is not None:
                 self.wind = self.frame_map.velocity_to_model(wind)
             return
-        obs = self.decoder.decode(msg, time)
+        obs = self.decoder.decode(msg, time, link)
         if obs is not None and self.tracks.update(obs):
-            self.aircraft_seen.add(obs.aircraft_id)
+            self.aircraft_seen.add(self.tracks.track_id(obs.aircraft_id))
 
     def advance(self, time: float) -> None:
         """Run every cycle due at or before `time`, before a message of `time` is applied."""
+        if self.now is not None and time < self.now - MAX_BACKSTEP_S:
+            self._new_recording(time)
         if self.now is not None and time < self.now:
-            return  # the source already rejected real jumps back; sub-second jitter just waits
+            return  # sub-second jitter between links just waits
         self.now = time
         cycle_s = self.cfg.cycle_s
         if self.next_cycle is None:
@@ -170,6 +183,16 @@ class Daemon:
         while time >= self.next_cycle:
             self.cycle(self.next_cycle)
             self.next_cycle += cycle_s
+
+    def _new_recording(self, time: float) -> None:
+        """Message time went back (a replay of concatenated recordings): end this one, start afresh."""
+        log.warning("message time jumps back %.1f s: a new recording starts; its tracks and alerts start afresh",
+                    self.now - time)
+        for pipeline in (self.pipeline, *self.extra_pipelines):
+            pipeline.events.update(event.event for event in pipeline.alerts.clear_all(self.now))
+        self.tracks.reset()
+        self.now, self.next_cycle = None, None
+        self.recordings += 1
 
     @property
     def alerts(self) -> AlertManager:
@@ -194,10 +217,12 @@ class Daemon:
         past_km = self.frame_map.to_model(snapshot.positions)
         wind = np.broadcast_to(self.wind, (len(snapshot.ids), past_km.shape[1], 2))
         batch = PastBatch(past_km, np.ascontiguousarray(wind), np.zeros(len(snapshot.ids), dtype=np.int64))
-        samples_km, used = self.predictor.predict(batch, snapshot.complete, self.n_samples, self.rng)
+        samples_km, used = self.predictor.predict(batch, snapshot.complete, snapshot.classes, self.n_samples,
+                                                  self.rng)
         self.predictions.update(used)
         return CyclePrediction(snapshot.ids, snapshot.positions[:, -1], self.frame_map.to_enu(samples_km),
-                               snapshot.on_ground, snapshot.at_field_level, dict(zip(snapshot.ids, used)))
+                               snapshot.airspace, snapshot.pending, dict(zip(snapshot.ids, used)),
+                               {a: c.value for a, c in zip(snapshot.ids, snapshot.classes)})
 
     def cycle(self, now: float) -> list[AlertEvent]:
         started = wallclock.perf_counter()
@@ -230,7 +255,9 @@ class Daemon:
             f"messages read: {sum(self.messages.values())} "
             f"({', '.join(f'{k} {v}' for k, v in self.messages.most_common())})",
             f"rejected: {self.rejects.total}" + "".join(f"\n  {reason}: {n}" for reason, n in sorted(self.rejects.counts.items())),
-            f"aircraft tracked: {len(self.aircraft_seen)}",
+            f"aircraft tracked: {len(self.aircraft_seen)}"
+            + (f" ({self.tracks.fusions} fused with another source's track)" if self.tracks.fusions else ""),
+            *([f"recordings: {self.recordings} (message time jumped back)"] if self.recordings > 1 else []),
             f"cycles: {self.cycle_stats.count} (p50 {self.cycle_stats.percentile_ms(50):.1f} ms, "
             f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms), predictor {self.predictor.name}"
             + (f" (aircraft-cycles: {', '.join(f'{k} {v}' for k, v in self.predictions.most_common())})"
@@ -247,7 +274,9 @@ def build(cfg: Config) -> Daemon:
 
 
 def add_collision_output(daemon: Daemon, source) -> None:
-    """Also send the alerts as MAVLink COLLISION messages, when the config enables it."""
+    """Also send the alerts as MAVLink COLLISION messages, when the config enables it.
+
+    `source`: the input, whose live links (every one) carry them when `collision_output.connect` is null."""
     if daemon.cfg.collision_output.enabled:
         sink = collision.open_sink(daemon.cfg.collision_output, daemon.cfg.alert_levels, source)
         if sink is not None:
@@ -293,11 +322,13 @@ def run_replay(cfg: Config, tlog_path: str, realtime: bool = False) -> int:
 
 
 def run_live(cfg: Config) -> int:
+    from utm_predict.mavlink.source import MultiLinkSource, link_urls
+
     daemon = build(cfg)
     stop = _StopFlag()
     stop.install()
-    source = open_source(cfg.connect, daemon.rejects)
-    log.info("listening on %s with predictor %s", cfg.connect, daemon.predictor.name)
+    source = MultiLinkSource(cfg.connect, daemon.rejects)
+    log.info("listening on %s with predictor %s", ", ".join(link_urls(cfg.connect)), daemon.predictor.name)
     # Held while a message is handled, so that a metrics scrape reads the counters between messages.
     lock = threading.Lock()
     metrics = None
@@ -307,11 +338,11 @@ def run_live(cfg: Config) -> int:
         add_collision_output(daemon, source)
         if cfg.metrics.port is not None:
             metrics = MetricsServer(daemon, lock, cfg.metrics.bind, cfg.metrics.port)
-        for time, msg in source:
+        for time, msg, link in source:
             if stop.event.is_set():
                 break
             with lock:
-                daemon.handle(time, msg)
+                daemon.handle(time, msg, link)
             elapsed = wallclock.monotonic() - last_status
             if elapsed >= STATUS_INTERVAL_S:
                 total = sum(daemon.messages.values())

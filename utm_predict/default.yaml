@@ -7,9 +7,15 @@ reference:
   lat: 40.774548          # degrees north
   lon: -79.959237         # degrees east
   elevation_m: 380.4      # field elevation above mean sea level (1,248 ft)
+  # Height of mean sea level above the WGS84 ellipsoid here (the geoid undulation, EGM96), m.
+  # Remote ID's geodetic altitude is ellipsoid height: MSL = geodetic - geoid_height_m.
+  # About -34 m at KBTP; look yours up for your site (e.g. NGA's EGM96 calculator).
+  geoid_height_m: -34.0
 
 # MAVLink input for `run`: any pymavlink connection string
-# (udpin:HOST:PORT, udpout:..., tcp:HOST:PORT, /dev/ttyUSB0,57600, file.tlog).
+# (udpin:HOST:PORT, udpout:..., tcp:HOST:PORT, /dev/ttyUSB0,57600, file.tlog), or a list of
+# them: several links are merged on arrival time. A UAV's system id names it only on its own
+# link: on the second and later links of the list it is "sys<id>@<link number>".
 connect: "udpin:0.0.0.0:14550"
 
 # Where alerts go: a JSON-lines file path (appended, flushed per event), or "-" for stdout.
@@ -32,14 +38,29 @@ cycle_s: 1.0
 lookahead_s: 120
 
 # Loss of separation: horizontal AND vertical distance both under these at one instant.
-# Defaults: ASTM F3442 small-UAS well clear, 2000 ft / 250 ft.
+# `separation` applies to every pair with a manned aircraft (ADS-B traffic without an emitter
+# category counts as manned). Defaults: ASTM F3442 small-UAS well clear from manned aircraft,
+# 2000 ft / 250 ft.
 separation:
   horizontal_m: 609.6
   vertical_m: 76.2
+# `separation_uas` applies when neither aircraft is manned (UAV against UAV, or against a
+# surface vehicle or obstacle). No standard sets a UAS-to-UAS volume yet; the default,
+# 250 ft / 100 ft, is about 4 s at the closing speed of two small UAVs head-on at 20 kt each,
+# so the 1 Hz prediction grid cannot step across it, and it lies well outside the small-UAS
+# near mid-air collision cylinder (100 ft radius; Weinert et al., "Well-Clear Recommendation
+# for Small Unmanned Aircraft Systems Based on Unmitigated Collision Risk", JAT 2018).
+separation_uas:
+  horizontal_m: 76.2
+  vertical_m: 30.5
 
-# Alert levels, checked from the last (most severe) to the first. A pair gets the most
-# severe level whose conflict probability and time to loss of separation it meets.
-# The first level decides when an alert is raised. Its values, and clear_after_s and
+# Alert levels, checked from the last (most severe) to the first. Each of the S x S pairs of
+# the two aircraft's predicted samples has a first second of loss of separation (or none);
+# a level is met when the share of sample pairs whose first loss comes within its
+# max_time_to_los_s reaches its min_probability. Losses beyond a level's horizon never count
+# for it. A pair gets the most severe level it meets; the first level decides when an alert
+# is raised. An alert reports the probability of the level it is at, the median first-loss
+# second over the sample pairs that lose separation (time_to_los_s) and the earliest. Its values, and clear_after_s and
 # tracking.drop_after_s, were chosen on the TrajAir train splits with
 # benchmarks/alert_quality.py (benchmarks/results/alert_quality_train.md): with GMR-net at
 # 1 nmi / 500 ft, 20 s and p >= 0.8 detect 945 of 1102 losses of separation (at most 946
@@ -65,11 +86,31 @@ hysteresis:
   clear_after_s: 30.0
   raise_after_s: 0.0
 
-# Aircraft on the ground (slower than max_speed_ms and below max_height_m above the
-# reference elevation) are tracked, but two of them are never a conflict.
+# Who is on the ground (utm_predict/airspace.py has every rule). Two aircraft on the ground
+# are never a conflict, nor is one on the ground and a manned aircraft below max_height_m
+# (a take-off or landing roll past it). A UAV is on the ground only when its own link says so
+# (EXTENDED_SYS_STATE landed, HEARTBEAT disarmed, Remote ID status ground) or it reports a
+# height above its take-off point under 1.5 m without moving; never from these settings.
 ground:
+  # Manned traffic: slower than max_speed_ms and lower than max_height_m above the reference.
   max_speed_ms: 15.0
   max_height_m: 60.0
+  # Rotorcraft and balloons hover: they must also be slower than this to be on the ground.
+  rotorcraft_max_speed_ms: 1.0
+
+# One aircraft heard on two sources (a UAV's GLOBAL_POSITION_INT and its own ADS-B Out or
+# Remote ID) is one track and never alerts against itself.
+identity:
+  # Explicit pairs [kept id, id folded into it], e.g. [[sys1, AE2F02], [sys2, "rid:1581F5FKD"]].
+  same_aircraft: []
+  # Fuse automatically two tracks from different sources, neither declaring a manned class,
+  # that have stayed within these distances and speed difference of each other at every cycle
+  # since both were tracked, for fuse_after_s. Aircraft that were ever apart are never fused.
+  auto_fuse: true
+  fuse_horizontal_m: 25.0
+  fuse_vertical_m: 50.0     # ADS-B pressure altitude and GNSS altitude differ by tens of metres
+  fuse_speed_ms: 3.0
+  fuse_after_s: 5.0
 
 tracking:
   # Seconds without a report after which a track is dropped, and no longer predicted. An
@@ -79,6 +120,13 @@ tracking:
   drop_after_s: 10.0
   # Reports implying a faster move than this from the track are rejected as impossible.
   gate_speed_ms: 200.0
+  # ADS-B reports whose receiver last heard the aircraft (tslc) longer ago than this are
+  # rejected as stale; younger ones are placed at the time the aircraft was heard.
+  max_report_age_s: 5.0
+  # Reports lower than this height above the reference are rejected as implausible (a
+  # receiver's 0 m MSL for "unknown", a GNSS without a fix). Pressure altitude reads up to
+  # about 220 m low on the highest-pressure days (1040 hPa), hence the margin.
+  min_height_m: -300.0
   # Kalman filter noise (constant-velocity model, 1 sigma), tuned on TrajAir tracks with
   # benchmarks/tune_tracking.py: these maximise the likelihood of the 1 s innovations on the
   # raw tracks (NIS 1.9 of 2 horizontally, 0.8 of 1 vertically), and the process noise is

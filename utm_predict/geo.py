@@ -16,10 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 import pymap3d
 
+from utm_predict.units import FOOT
+
 # TrajAir runway frame (shared/data/trajair README): KBTP runway 08 and 26 thresholds.
 KBTP_RWY08 = (40.774548, -79.959237)
 KBTP_RWY26 = (40.778630, -79.942803)
-KBTP_FIELD_ELEVATION_M = 1248 * 0.3048
+KBTP_FIELD_ELEVATION_M = 1248 * FOOT
 
 
 @dataclass(frozen=True)

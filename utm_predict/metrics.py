@@ -53,6 +53,11 @@ def render(daemon) -> str:
            [({"aircraft": t.aircraft_id}, now - t.time) for t in sorted(daemon.tracks, key=lambda t: t.aircraft_id)])
     family("aircraft_seen_total", "counter", "Distinct aircraft tracked since the start.",
            [({}, len(daemon.aircraft_seen))])
+    family("tracks_fused_total", "counter", "Tracks found to be one aircraft heard on two sources, and fused.",
+           [({}, daemon.tracks.fusions)])
+    family("reports_superseded_total", "counter",
+           "Reports of a fused track's second source not used while its own source was live.",
+           [({}, sum(daemon.tracks.superseded.values()))])
     family("alerts_total", "counter", "Alert events written, by event.",
            [({"event": e}, daemon.events[e]) for e in ("raised", "updated", "cleared")])
     family("alerts_active", "gauge", "Pairs with a raised alert that has not cleared.",

@@ -10,20 +10,29 @@ Each track also keeps its filtered state on every whole second of message
 time it has passed (the filter's prediction to that second, or its posterior
 when a report falls on it), in a small ring buffer. A snapshot reads the last
 11 of those seconds for all tracks at once: the past that a predictor needs.
+
+One aircraft, one track (`airspace` rule 5): ids the config maps to another
+are folded into it, and two tracks that have been together since they began
+are fused into the one from the better source. A fused track takes its other
+source's reports only while its own source is silent.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
+from scipy.spatial import cKDTree
 
-from utm_predict.config import Ground, Tracking
+from utm_predict import airspace
+from utm_predict.airspace import AircraftClass, AirspaceRules, AirspaceState
+from utm_predict.config import Identity, Tracking
 from utm_predict.rejects import Rejects
 
 if TYPE_CHECKING:
@@ -44,6 +53,11 @@ VELOCITY_NOISE_VERTICAL_MS = 1.0
 # Velocity uncertainty (1 sigma) of a track started from a position alone:
 # anything from parked to a fast approach.
 INITIAL_VELOCITY_SIGMA_MS = np.array([60.0, 60.0, 10.0])
+# Two tracks first seen together count as "together since both were tracked" when the
+# younger began at most this long before the cycle that first compares them.
+PAIR_START_GRACE_S = 2.0
+# Positions closer in time than this (two receivers) are too close to difference into a velocity.
+MIN_VELOCITY_BASE_S = 0.5
 
 _NO_SECOND = np.iinfo(np.int64).min  # ring slot never written
 
@@ -58,10 +72,10 @@ class TrackSnapshot:
                 track was updated throughout, never silent for more than 2 s.
                 Otherwise the seconds before the track began are filled by
                 back-extrapolating its earliest point with the current velocity.
-    on_ground:  (A,) bool, slower than ground.max_speed_ms and lower than
-                ground.max_height_m above the reference.
-    at_field_level: (A,) bool, lower than ground.max_height_m, whatever the speed
-                (parked, taxiing, or on a take-off or landing roll).
+    classes:    A aircraft classes.
+    airspace:   who is on the ground, who is manned (`airspace.AirspaceRules.state`).
+    pending:    (P, 2) int index pairs (i < j) of tracks that may be one aircraft and are
+                not fused yet: they never alert against each other.
     """
 
     time: float
@@ -69,8 +83,9 @@ class TrackSnapshot:
     positions: np.ndarray
     velocities: np.ndarray
     complete: np.ndarray
-    on_ground: np.ndarray
-    at_field_level: np.ndarray
+    classes: list[AircraftClass]
+    airspace: AirspaceState
+    pending: np.ndarray
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -79,15 +94,22 @@ class TrackSnapshot:
 class Track:
     """One aircraft's filter, its 1 Hz ring of states and its gating state."""
 
-    __slots__ = ("aircraft_id", "kind", "callsign", "kf", "time", "continuous_since", "ring", "ring_second",
-                 "gated_first", "gated_last")
+    __slots__ = ("aircraft_id", "source", "aircraft_class", "callsign", "reported_on_ground",
+                 "height_above_takeoff_m", "kf", "velocity_known", "time", "own_time", "first_time",
+                 "continuous_since", "ring", "ring_second", "gated_first", "gated_last")
 
-    def __init__(self, obs: "Observation", kf: KalmanFilter) -> None:
-        self.aircraft_id = obs.aircraft_id
-        self.kind = obs.kind
+    def __init__(self, aircraft_id: str, obs: "Observation", kf: KalmanFilter) -> None:
+        self.aircraft_id = aircraft_id
+        self.source = obs.source
+        self.aircraft_class = obs.aircraft_class
         self.callsign = obs.callsign
+        self.reported_on_ground = obs.reported_on_ground
+        self.height_above_takeoff_m = obs.height_above_takeoff_m
         self.kf = kf
+        self.velocity_known = obs.velocity is not None
         self.time = obs.time  # of the last update
+        self.own_time = obs.time  # of the last update under the track's own id (not a fused one)
+        self.first_time = obs.time
         self.continuous_since = obs.time  # start of the history without a gap over MAX_GAP_S
         self.ring = np.zeros((RING_SECONDS, 6))
         self.ring_second = np.full(RING_SECONDS, _NO_SECOND, dtype=np.int64)
@@ -124,11 +146,18 @@ class Track:
 class TrackTable:
     """Tracks by aircraft id, fed one observation at a time."""
 
-    def __init__(self, tracking: Tracking, ground: Ground, rejects: Rejects) -> None:
+    def __init__(self, tracking: Tracking, identity: Identity, rules: AirspaceRules, rejects: Rejects) -> None:
         self.tracking = tracking
-        self.ground = ground
+        self.identity = identity
+        self.rules = rules
         self.rejects = rejects
         self._tracks: dict[str, Track] = {}
+        self._configured_alias = {folded: kept for kept, folded in identity.same_aircraft}
+        self._alias = dict(self._configured_alias)  # id → the track it is folded into
+        self._together_since: dict[tuple[str, str], float] = {}  # pairs together since both began
+        self._apart: set[tuple[str, str]] = set()  # pairs that were ever apart: two aircraft
+        self.fusions = 0
+        self.superseded = Counter()  # fused reports not used (the track's own source was live), by id
         sh, sv = tracking.measurement_noise_horizontal_m, tracking.measurement_noise_vertical_m
         self._h_position = np.eye(3, 6)
         self._r_position = np.diag([sh**2, sh**2, sv**2])
@@ -158,8 +187,19 @@ class TrackTable:
     def track(self, aircraft_id: str) -> Track | None:
         return self._tracks.get(aircraft_id)
 
+    def track_id(self, aircraft_id: str) -> str:
+        """The id of the track that reports under `aircraft_id` go to."""
+        return self._alias.get(aircraft_id, aircraft_id)
+
+    def reset(self) -> None:
+        """Forget every track (a new recording starts); the configured id mapping stays."""
+        self._tracks.clear()
+        self._alias = dict(self._configured_alias)
+        self._together_since.clear()
+        self._apart.clear()
+
     def update(self, obs: "Observation") -> bool:
-        """Fold one report into its aircraft's track; False when it was rejected (and counted)."""
+        """Fold one report into its aircraft's track; False when it was rejected (and counted) or superseded."""
         position = np.asarray(obs.position, dtype=float)
         velocity = None if obs.velocity is None else np.asarray(obs.velocity, dtype=float)
         # A squared norm is finite only when every component is (and not absurdly large).
@@ -168,10 +208,15 @@ class TrackTable:
             return False
         if velocity is not None and (velocity.shape != (3,) or not math.isfinite(velocity @ velocity)):
             velocity = None  # the position is still good
-        track = self._tracks.get(obs.aircraft_id)
+        track_id = self.track_id(obs.aircraft_id)
+        own = track_id == obs.aircraft_id
+        track = self._tracks.get(track_id)
         if track is None:
-            self._tracks[obs.aircraft_id] = Track(obs, self._new_filter(position, velocity))
+            self._tracks[track_id] = Track(track_id, obs, self._new_filter(position, velocity))
             return True
+        if not own and obs.time - track.own_time <= MAX_GAP_S:
+            self.superseded[obs.aircraft_id] += 1
+            return False
         dt = obs.time - track.time
         if dt == 0:
             self.rejects.add("duplicate report", f"{obs.aircraft_id} at {obs.time}")
@@ -180,7 +225,9 @@ class TrackTable:
             self.rejects.add("out-of-order report", f"{obs.aircraft_id} {-dt:.1f} s older than its track")
             return False
         x = track.kf.x
-        miss = position - x[:3] - dt * x[3:]
+        # A track begun from a position alone has no velocity yet: its second position gives one.
+        first_velocity = velocity is None and not track.velocity_known and dt >= MIN_VELOCITY_BASE_S
+        miss = position - x[:3] - (0.0 if first_velocity else dt) * x[3:]
         # Reports a few ms apart (two receivers) are judged over one second, not on their jitter.
         implied_speed = math.sqrt(miss @ miss) / max(dt, 1.0)
         if implied_speed > self.tracking.gate_speed_ms:
@@ -192,6 +239,9 @@ class TrackTable:
         track.gated_first = track.gated_last = None
         track.record_prediction(obs.time)
         kf = track.kf
+        if first_velocity:
+            kf.x[3:] = miss / dt
+            kf.P[3:, 3:] = 2.0 * self._r_position / dt**2
         kf.predict(F=self._eye + dt * self._shift, Q=self._q(dt))
         if velocity is None:
             kf.update(position, R=self._r_position, H=self._h_position)
@@ -200,7 +250,12 @@ class TrackTable:
         if dt > MAX_GAP_S:
             track.continuous_since = obs.time
         track.time = obs.time
-        track.kind, track.callsign = obs.kind, obs.callsign or track.callsign
+        track.velocity_known = track.velocity_known or first_velocity or velocity is not None
+        if own:
+            track.own_time = obs.time
+            track.reported_on_ground = obs.reported_on_ground
+            track.height_above_takeoff_m = obs.height_above_takeoff_m
+            track.aircraft_class, track.callsign = obs.aircraft_class, obs.callsign or track.callsign
         track.record_posterior()
         return True
 
@@ -209,15 +264,25 @@ class TrackTable:
         stale = [a for a, t in self._tracks.items() if now - t.time > self.tracking.drop_after_s]
         for aircraft_id in stale:
             del self._tracks[aircraft_id]
+        if stale:
+            gone = set(stale)
+            self._alias = {a: k for a, k in self._alias.items() if k not in gone or a in self._configured_alias}
+            self._together_since = {p: t for p, t in self._together_since.items() if not gone & set(p)}
+            self._apart = {p for p in self._apart if not gone & set(p)}
         return stale
 
     def snapshot(self, now: float) -> TrackSnapshot:
+        """Every track at `now`. Also advances automatic fusion (rule 5): call once per cycle."""
+        if self.identity.auto_fuse:
+            self._fuse(now)
         ids = sorted(self._tracks)
         tracks = [self._tracks[a] for a in ids]
         n = len(tracks)
+        classes = [t.aircraft_class for t in tracks]
         if n == 0:
             empty = np.zeros(0, dtype=bool)
-            return TrackSnapshot(now, [], np.zeros((0, HISTORY_STEPS, 3)), np.zeros((0, 3)), empty, empty, empty)
+            return TrackSnapshot(now, [], np.zeros((0, HISTORY_STEPS, 3)), np.zeros((0, 3)), empty, [],
+                                 AirspaceState(empty, empty, empty), np.zeros((0, 2), dtype=np.int64))
         x = np.array([t.kf.x for t in tracks])  # (A, 6)
         last = np.array([t.time for t in tracks])
         since = np.array([t.continuous_since for t in tracks])
@@ -244,10 +309,60 @@ class TrackTable:
         positions = np.where(valid[..., None], positions, anchor[:, None] + steps * velocity[:, None])
 
         complete = valid.all(axis=1) & (since <= times[0]) & (now - last <= MAX_GAP_S)
-        speed = np.linalg.norm(velocity, axis=1)
-        at_field_level = positions[:, -1, 2] < self.ground.max_height_m
-        on_ground = (speed < self.ground.max_speed_ms) & at_field_level
-        return TrackSnapshot(now, ids, positions, velocity.copy(), complete, on_ground, at_field_level)
+        state = self.rules.state(classes, positions[:, -1, 2], np.linalg.norm(velocity, axis=1),
+                                 np.array([t.reported_on_ground for t in tracks]),
+                                 np.array([t.height_above_takeoff_m for t in tracks]))
+        index = {a: k for k, a in enumerate(ids)}
+        pending = np.array(sorted((index[a], index[b]) for a, b in self._together_since
+                                  if a in index and b in index), dtype=np.int64).reshape(-1, 2)
+        return TrackSnapshot(now, ids, positions, velocity.copy(), complete, classes, state, pending)
+
+    def _fuse(self, now: float) -> None:
+        """Advance rule 5: note which candidate pairs are together, fuse those together long enough."""
+        candidates = [t for t in self._tracks.values() if airspace.may_fuse(t.aircraft_class)]
+        if len(candidates) < 2:
+            self._together_since = {p: t for p, t in self._together_since.items()
+                                    if p[0] in self._tracks and p[1] in self._tracks}
+            return
+        x = np.array([t.kf.x + np.r_[(now - t.time) * t.kf.x[3:], np.zeros(3)] for t in candidates])
+        near = cKDTree(x[:, :2]).query_pairs(self.identity.fuse_horizontal_m, output_type="ndarray")
+        near = near[[airspace.may_be_one_aircraft(candidates[i].source, candidates[i].aircraft_class,
+                                                  candidates[j].source, candidates[j].aircraft_class)
+                     for i, j in near]] if len(near) else near.reshape(0, 2)
+        together = airspace.together(self.identity, x[near[:, 0], :3] - x[near[:, 1], :3],
+                                     x[near[:, 0], 3:] - x[near[:, 1], 3:]) if len(near) else np.zeros(0, bool)
+        now_together = set()
+        for (i, j), ok in zip(near.tolist(), together.tolist()):
+            a, b = candidates[i], candidates[j]
+            pair = tuple(sorted((a.aircraft_id, b.aircraft_id)))
+            if not ok or pair in self._apart:
+                continue
+            now_together.add(pair)
+            if pair not in self._together_since:
+                began = max(a.first_time, b.first_time)
+                if now - began > PAIR_START_GRACE_S:
+                    self._apart.add(pair)  # they came together: two aircraft converging
+                    now_together.discard(pair)
+                    continue
+                self._together_since[pair] = began
+        for pair in self._together_since.keys() - now_together:
+            self._apart.add(pair)
+        self._together_since = {p: t for p, t in self._together_since.items() if p in now_together}
+        for pair, began in list(self._together_since.items()):
+            if now - began >= self.identity.fuse_after_s and pair in self._together_since:
+                self._merge(*pair)
+
+    def _merge(self, a: str, b: str) -> None:
+        """Fold the track from the less precise source into the other."""
+        kept, folded = sorted((self._tracks[a], self._tracks[b]),
+                              key=lambda t: (airspace.SOURCE_PRIORITY.get(t.source, 9), t.aircraft_id))
+        del self._tracks[folded.aircraft_id]
+        self._alias = {k: (kept.aircraft_id if v == folded.aircraft_id else v) for k, v in self._alias.items()}
+        self._alias[folded.aircraft_id] = kept.aircraft_id
+        self._together_since = {p: t for p, t in self._together_since.items() if folded.aircraft_id not in p}
+        self.fusions += 1
+        log.info("%s (%s) and %s (%s) have flown together since they were first heard: one aircraft, "
+                 "tracked as %s", kept.aircraft_id, kept.source, folded.aircraft_id, folded.source, kept.aircraft_id)
 
     def _q(self, dt: float) -> np.ndarray:
         dt2 = dt * dt
@@ -276,11 +391,13 @@ class TrackTable:
     def _restart(self, track: Track, obs: "Observation", position: np.ndarray, velocity: np.ndarray | None) -> None:
         first_time, first_position = track.gated_first
         kf = self._new_filter(position, velocity)
+        restarted = Track(track.aircraft_id, obs, kf)
         if velocity is None:
             # The gated run itself says how the aircraft moves.
             span = obs.time - first_time
             kf.x[3:] = (position - first_position) / span
             kf.P[3:, 3:] = 2.0 * self._r_position / span**2
+            restarted.velocity_known = True
         log.info("track %s restarted %.0f m from where it was after %.0f s of gated reports",
-                 obs.aircraft_id, np.linalg.norm(position - track.kf.x[:3]), obs.time - first_time)
-        self._tracks[obs.aircraft_id] = Track(obs, kf)
+                 track.aircraft_id, np.linalg.norm(position - track.kf.x[:3]), obs.time - first_time)
+        self._tracks[track.aircraft_id] = restarted

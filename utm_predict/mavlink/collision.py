@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from utm_predict.alerts import AlertEvent
 from utm_predict.config import AlertLevel, CollisionOutput
-from utm_predict.mavlink.source import MessageSource, _connect
+from utm_predict.mavlink.source import MessageSource, MultiLinkSource, _connect
 
 log = logging.getLogger(__name__)
 
@@ -79,8 +79,9 @@ class CollisionSink:
             self._link.close()
 
 
-def open_sink(output: CollisionOutput, levels: tuple[AlertLevel, ...], source: MessageSource) -> CollisionSink | None:
-    """The sink `output` asks for: on its own connection, or on the input link of a live `source`.
+def open_sink(output: CollisionOutput, levels: tuple[AlertLevel, ...],
+              source: MessageSource | MultiLinkSource) -> CollisionSink | None:
+    """The sink `output` asks for: on its own connection, or on the input links of a live `source` (all of them).
 
     None (with a warning) when it asks for the input link and `source` is a tlog.
     """

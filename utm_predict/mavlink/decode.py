@@ -1,13 +1,20 @@
 """MAVLink messages → validated Observations in the daemon's ENU frame.
 
-This is the only module that knows MAVLink units (degE7, mm, cm/s, cdeg).
-Everything it returns is SI in the local ENU frame of `geo.LocalFrame`.
+This module (with `remote_id`, for the Remote ID messages) is the only one
+that knows MAVLink units (degE7, mm, cm/s, cdeg). Everything it returns is SI
+in the local ENU frame of `geo.LocalFrame`.
 
 ADSB_VEHICLE altitude: both altitude types (0, barometric on QNH; 1, GNSS)
 are taken as altitude above mean sea level. They differ by the local pressure
 offset or the geoid height, a few tens of metres that stay nearly constant
 for one aircraft, and the TrajAir model was trained on barometric altitudes
 handled exactly this way.
+
+Every report carries what the aircraft is (`airspace.AircraftClass`): a UAV
+for GLOBAL_POSITION_INT (a vehicle on our own link) and Remote ID, the
+emitter type for ADS-B. A UAV on our link also states whether it is on the
+ground (EXTENDED_SYS_STATE landed state, else HEARTBEAT's armed flag), which
+is attached to its reports.
 """
 
 from __future__ import annotations
@@ -15,23 +22,48 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from utm_predict import geo
+from utm_predict.airspace import AircraftClass
+from utm_predict.mavlink import remote_id
+from utm_predict.mavlink.fields import CDEG, CM_S, DEGE7, MAX_ALTITUDE_M, MAX_SPEED_MS, MIN_ALTITUDE_M, MM
 from utm_predict.rejects import Rejects
 
-MAX_SPEED_MS = 400.0
-MIN_ALTITUDE_M = -1000.0
-MAX_ALTITUDE_M = 20000.0
+if TYPE_CHECKING:
+    from utm_predict.config import Config
+
 MAX_ICAO_ADDRESS = 0xFFFFFF
 MAX_WIND_MS = 100.0
 
-DEGE7 = 1e-7
-MM = 1e-3
-CM_S = 1e-2
-CDEG = 1e-2
+_E = mavlink
+EMITTER_CLASSES = {
+    _E.ADSB_EMITTER_TYPE_LIGHT: AircraftClass.LIGHT,
+    _E.ADSB_EMITTER_TYPE_SMALL: AircraftClass.SMALL,
+    _E.ADSB_EMITTER_TYPE_LARGE: AircraftClass.LARGE,
+    _E.ADSB_EMITTER_TYPE_HIGH_VORTEX_LARGE: AircraftClass.LARGE,
+    _E.ADSB_EMITTER_TYPE_HEAVY: AircraftClass.LARGE,
+    _E.ADSB_EMITTER_TYPE_HIGHLY_MANUV: AircraftClass.LARGE,
+    _E.ADSB_EMITTER_TYPE_ROTOCRAFT: AircraftClass.ROTORCRAFT,
+    _E.ADSB_EMITTER_TYPE_GLIDER: AircraftClass.GLIDER,
+    _E.ADSB_EMITTER_TYPE_ULTRA_LIGHT: AircraftClass.GLIDER,
+    _E.ADSB_EMITTER_TYPE_PARACHUTE: AircraftClass.GLIDER,
+    _E.ADSB_EMITTER_TYPE_LIGHTER_AIR: AircraftClass.BALLOON,
+    _E.ADSB_EMITTER_TYPE_UAV: AircraftClass.UAV,
+    _E.ADSB_EMITTER_TYPE_EMERGENCY_SURFACE: AircraftClass.SURFACE,
+    _E.ADSB_EMITTER_TYPE_SERVICE_SURFACE: AircraftClass.SURFACE,
+    _E.ADSB_EMITTER_TYPE_POINT_OBSTACLE: AircraftClass.OBSTACLE,
+}  # the rest (no information, unassigned, space vehicle) are UNKNOWN
+LANDED_STATES = {_E.MAV_LANDED_STATE_ON_GROUND: True, _E.MAV_LANDED_STATE_IN_AIR: False,
+                 _E.MAV_LANDED_STATE_TAKEOFF: False, _E.MAV_LANDED_STATE_LANDING: False}
+
+
+def uav_id(system_id: int, link: int) -> str:
+    """A UAV on our link by its system id: "sys7", "sys7@2" on the second link (system ids are per link)."""
+    return f"sys{system_id}" if link == 0 else f"sys{system_id}@{link + 1}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,21 +71,27 @@ class Observation:
     """One position report, in SI units in the daemon's ENU frame.
 
     aircraft_id: ADS-B traffic by ICAO address as 6 upper-case hex digits
-                 ("A1B2C3"); a UAV reporting GLOBAL_POSITION_INT as "sys<id>".
-    time:        message time, Unix seconds.
+                 ("A1B2C3"); a UAV reporting GLOBAL_POSITION_INT as "sys<id>" (uav_id);
+                 a Remote ID UAS as "rid:<its UAS id>".
+    time:        when the position was true, Unix seconds: message time, less the
+                 ADS-B receiver's time since it last heard the aircraft (tslc).
     position:    (3,) metres ENU at the reference; up = altitude MSL − reference elevation.
     velocity:    (3,) m/s ENU, or None when the message has no valid velocity.
-    kind:        "adsb" or "uav".
-    report_age_s: ADS-B time since the receiver last heard the aircraft (tslc).
+    source:      "adsb", "own_uav" (GLOBAL_POSITION_INT) or "remote_id".
+    aircraft_class: what the aircraft is.
+    reported_on_ground: the aircraft's own link or Remote ID says it is on the ground.
+    height_above_takeoff_m: height over its take-off point, NaN when not reported.
     """
 
     aircraft_id: str
     time: float
     position: np.ndarray
     velocity: np.ndarray | None
-    kind: str
+    source: str
+    aircraft_class: AircraftClass
     callsign: str = ""
-    report_age_s: float = 0.0
+    reported_on_ground: bool = False
+    height_above_takeoff_m: float = math.nan
 
 
 class Decoder:
@@ -64,18 +102,40 @@ class Decoder:
     are normal link traffic: they are tallied in `ignored`, not rejected.
     """
 
-    def __init__(self, frame: geo.LocalFrame, rejects: Rejects) -> None:
+    def __init__(self, frame: geo.LocalFrame, rejects: Rejects, *, max_report_age_s: float = math.inf,
+                 min_height_m: float = -math.inf, geoid_height_m: float = 0.0) -> None:
         self.frame = frame
         self.rejects = rejects
+        self._remote_id = remote_id.RemoteIdDecoder(rejects, geoid_height_m=geoid_height_m)
+        self.max_report_age_s = max_report_age_s
+        self.min_altitude_m = frame.elevation_m + min_height_m
         self.ignored: Counter[str] = Counter()
+        # UAV id → on the ground by its own link: the landed state wins over the armed flag.
+        self._landed: dict[str, bool] = {}
+        self._disarmed: dict[str, bool] = {}
 
-    def decode(self, msg, time: float) -> Observation | None:
+    @classmethod
+    def from_config(cls, cfg: "Config", rejects: Rejects) -> "Decoder":
+        frame = geo.LocalFrame(cfg.reference.lat, cfg.reference.lon, cfg.reference.elevation_m)
+        return cls(frame, rejects, max_report_age_s=cfg.tracking.max_report_age_s,
+                   min_height_m=cfg.tracking.min_height_m, geoid_height_m=cfg.reference.geoid_height_m)
+
+    def decode(self, msg, time: float, link: int = 0) -> Observation | None:
+        """One message received at `time` on input link number `link` (0-based)."""
         kind = msg.get_type()
         if kind == "ADSB_VEHICLE":
             return self._adsb_vehicle(msg, time)
         if kind == "GLOBAL_POSITION_INT":
-            return self._global_position_int(msg, time)
-        if kind == "BAD_DATA":
+            return self._global_position_int(msg, time, link)
+        if kind in remote_id.MESSAGE_TYPES:
+            return self._remote_id_report(self._remote_id.decode(msg), time)
+        if kind == "HEARTBEAT":
+            self._heartbeat(msg, link)
+        elif kind == "EXTENDED_SYS_STATE":
+            self._extended_sys_state(msg, link)
+        if kind in ("HEARTBEAT", "EXTENDED_SYS_STATE"):
+            self.ignored[kind] += 1
+        elif kind == "BAD_DATA":
             self.rejects.add("bad_data", getattr(msg, "reason", ""))
         elif kind.startswith("UNKNOWN_"):
             # pymavlink names a message id missing from the dialect UNKNOWN_<id>.
@@ -106,7 +166,14 @@ class Decoder:
         if icao > MAX_ICAO_ADDRESS:
             self.rejects.add("adsb_icao_out_of_range", f"ICAO address {icao:#x} has more than 24 bits")
             return None
+        if icao == 0:
+            # Not an address anyone is assigned: every such transmitter would merge into one track.
+            self.rejects.add("adsb_icao_zero", "ICAO address 0 identifies no aircraft")
+            return None
         aircraft_id = f"{icao:06X}"
+        if msg.tslc > self.max_report_age_s:
+            self.rejects.add("adsb_report_too_old", f"{aircraft_id} last heard {msg.tslc} s before the report")
+            return None
         if not flags & mavlink.ADSB_FLAGS_VALID_COORDS:
             self.rejects.add("adsb_coords_not_valid", aircraft_id)
             return None
@@ -125,18 +192,50 @@ class Decoder:
         if flags & mavlink.ADSB_FLAGS_VALID_CALLSIGN:
             callsign = msg.callsign.decode("ascii", "replace") if isinstance(msg.callsign, bytes) else msg.callsign
             callsign = callsign.strip("\x00 ")
-        return self._observation(aircraft_id, time, msg.lat * DEGE7, msg.lon * DEGE7, msg.altitude * MM,
-                                 velocity, "adsb", callsign, float(msg.tslc))
+        return self._observation(aircraft_id, time - msg.tslc, msg.lat * DEGE7, msg.lon * DEGE7,
+                                 msg.altitude * MM, velocity, "adsb",
+                                 EMITTER_CLASSES.get(msg.emitter_type, AircraftClass.UNKNOWN), callsign)
 
-    def _global_position_int(self, msg, time: float) -> Observation | None:
+    def _global_position_int(self, msg, time: float, link: int) -> Observation | None:
         # GLOBAL_POSITION_INT velocity is NED: north vx, east vy, down vz.
         velocity = (msg.vy * CM_S, msg.vx * CM_S, -msg.vz * CM_S)
-        return self._observation(f"sys{msg.get_srcSystem()}", time, msg.lat * DEGE7, msg.lon * DEGE7,
-                                 msg.alt * MM, velocity, "uav", "", 0.0)
+        aircraft_id = uav_id(msg.get_srcSystem(), link)
+        return self._observation(aircraft_id, time, msg.lat * DEGE7, msg.lon * DEGE7, msg.alt * MM, velocity,
+                                 "own_uav", AircraftClass.UAV, "", self.on_ground_by_link(aircraft_id),
+                                 msg.relative_alt * MM)
+
+    def _remote_id_report(self, report: remote_id.RemoteIdReport | None, time: float) -> Observation | None:
+        if report is None:
+            return None  # a basic id, or a location rejected and counted
+        # Every Remote ID aircraft is a UAS, whatever its UA type.
+        return self._observation(f"rid:{report.uas_id}", time, report.lat_deg, report.lon_deg, report.alt_msl_m,
+                                 report.velocity_enu_ms, "remote_id", AircraftClass.UAV, "",
+                                 report.on_ground is True,
+                                 math.nan if report.height_m is None else report.height_m)
+
+    def on_ground_by_link(self, aircraft_id: str) -> bool:
+        """What the UAV's own link last said: landed state if it sends one, else disarmed."""
+        landed = self._landed.get(aircraft_id)
+        return self._disarmed.get(aircraft_id, False) if landed is None else landed
+
+    def _heartbeat(self, msg, link: int) -> None:
+        # Ground stations, ADS-B receivers and companions send heartbeats too; only an autopilot's is the vehicle's.
+        if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+            return
+        self._disarmed[uav_id(msg.get_srcSystem(), link)] = not msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+    def _extended_sys_state(self, msg, link: int) -> None:
+        aircraft_id = uav_id(msg.get_srcSystem(), link)
+        landed = LANDED_STATES.get(msg.landed_state)
+        if landed is None:
+            self._landed.pop(aircraft_id, None)  # undefined: fall back on the armed flag
+        else:
+            self._landed[aircraft_id] = landed
 
     def _observation(self, aircraft_id: str, time: float, lat: float, lon: float, alt_m: float,
-                     velocity: tuple[float, float, float] | None, kind: str, callsign: str,
-                     report_age_s: float) -> Observation | None:
+                     velocity: tuple[float, float, float] | None, source: str, aircraft_class: AircraftClass,
+                     callsign: str, reported_on_ground: bool = False,
+                     height_above_takeoff_m: float = math.nan) -> Observation | None:
         values = (lat, lon, alt_m, *(velocity or ()))
         if not all(math.isfinite(v) for v in values):
             self.rejects.add("non_finite_value", f"{aircraft_id}: {values}")
@@ -154,6 +253,10 @@ class Decoder:
         if not MIN_ALTITUDE_M <= alt_m <= MAX_ALTITUDE_M:
             self.rejects.add("altitude_out_of_range", f"{aircraft_id}: {alt_m:.1f} m MSL")
             return None
+        if alt_m < self.min_altitude_m:
+            self.rejects.add("altitude_below_field", f"{aircraft_id}: {alt_m:.1f} m MSL, "
+                                                     f"{self.frame.elevation_m - alt_m:.0f} m below the reference")
+            return None
         if velocity is not None and math.hypot(*velocity) > MAX_SPEED_MS:
             self.rejects.add("speed_out_of_range", f"{aircraft_id}: {math.hypot(*velocity):.1f} m/s")
             return None
@@ -162,4 +265,5 @@ class Decoder:
         if velocity is not None:
             velocity = np.array(velocity)
             velocity.flags.writeable = False
-        return Observation(aircraft_id, float(time), position, velocity, kind, callsign, report_age_s)
+        return Observation(aircraft_id, float(time), position, velocity, source, aircraft_class, callsign,
+                           reported_on_ground, float(height_above_takeoff_m))

@@ -1,9 +1,10 @@
-"""MAVLink input: a tlog file or a live pymavlink link, as (message time, message).
+"""MAVLink input: a tlog file or live pymavlink links, as (message time, message).
 
 The message time is the tlog timestamp when replaying and the receive time
 when live; it is the daemon's only clock. A live source also yields
 `(now, None)` ticks when no message has been yielded for `TICK_S`, so the
 loop that consumes it can run its cycle and notice a shutdown request.
+`MultiLinkSource` reads several live links at once, as (time, message, link).
 """
 
 from __future__ import annotations
@@ -13,9 +14,12 @@ import contextlib
 import logging
 import math
 import os
+import queue
 import sys
+import threading
 import time as clock
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from itertools import chain, pairwise
 from pathlib import Path
 
 from pymavlink import mavutil
@@ -33,14 +37,27 @@ READ_BYTES = 65536
 # and remembers at most MAX_UDP_PEERS of them.
 PEER_TIMEOUT_S = 30.0
 MAX_UDP_PEERS = 64
+# Reads (a datagram, or up to READ_BYTES of a stream) waiting for a daemon that
+# has fallen behind, over all the links of a MultiLinkSource.
+MAX_QUEUED_READS = 1024
+
+
+def _print_to_stderr(*values, **kwargs) -> None:
+    kwargs.setdefault("file", sys.stderr)
+    print(*values, **kwargs)
+
+
+# pymavlink reports a lost TCP peer and the like with print(): keep stdout for
+# alerts. Swapping sys.stdout around each call instead is not safe with a
+# reader thread per link (two overlapping swaps restore each other's).
+mavutil.print = _print_to_stderr
 
 
 class MessageSource(abc.ABC):
     """Iterable of (time, message), with message None for an idle tick (live only).
 
-    A message whose time is more than MAX_BACKSTEP_S behind the latest one
-    yielded is skipped as "time_backwards": a time far in the past would
-    rewind every track and alert. Use as a context manager or call close().
+    `latest_time` is the latest message time yielded. Use as a context
+    manager or call close().
     """
 
     live: bool = False
@@ -48,14 +65,6 @@ class MessageSource(abc.ABC):
     def __init__(self, rejects: Rejects) -> None:
         self.rejects = rejects
         self.latest_time: float | None = None
-
-    def _in_order(self, time: float) -> bool:
-        if self.latest_time is not None and time < self.latest_time - MAX_BACKSTEP_S:
-            self.rejects.add("time_backwards", f"{time:.3f} is {self.latest_time - time:.1f} s behind")
-            return False
-        if self.latest_time is None or time > self.latest_time:
-            self.latest_time = time
-        return True
 
     @abc.abstractmethod
     def __iter__(self) -> Iterator[tuple[float, mavlink.MAVLink_message | None]]: ...
@@ -71,7 +80,14 @@ class MessageSource(abc.ABC):
 
 
 class TlogSource(MessageSource):
-    """Replays a tlog on its recorded timestamps, as fast as it is read."""
+    """Replays a tlog on its recorded timestamps, as fast as it is read.
+
+    A record more than MAX_BACKSTEP_S behind the latest one yielded starts a
+    new recording (two tlogs concatenated, a clock reset): it is logged,
+    counted in `new_recordings`, and yielded with the ones after it. When the
+    next record is back at the earlier time, it was a single corrupt
+    timestamp instead, skipped as "time_backwards".
+    """
 
     def __init__(self, path: str | Path, rejects: Rejects) -> None:
         super().__init__(rejects)
@@ -79,11 +95,23 @@ class TlogSource(MessageSource):
         if not self.path.is_file():
             raise FileNotFoundError(f"tlog not found: {self.path}")
         self._records = read_tlog(self.path, rejects)
+        self.new_recordings = 0
 
     def __iter__(self) -> Iterator[tuple[float, mavlink.MAVLink_message]]:
-        for time, msg in self._records:
-            if self._in_order(time):
-                yield time, msg
+        # Each record with the one after it (None after the last), to tell a recording from a corrupt time.
+        for number, ((time, msg), following) in enumerate(pairwise(chain(self._records, (None,))), 1):
+            latest = self.latest_time
+            if latest is not None and time < latest - MAX_BACKSTEP_S:
+                if following is not None and following[0] >= latest - MAX_BACKSTEP_S:
+                    self.rejects.add("time_backwards", f"{self.path.name} record {number}: {time:.3f} is "
+                                                       f"{latest - time:.1f} s behind")
+                    continue
+                log.warning("tlog %s: message time jumps back %.1f s at record %d: a new recording starts; "
+                            "tracks restart", self.path.name, latest - time, number)
+                self.new_recordings += 1
+                latest = None
+            self.latest_time = time if latest is None else max(latest, time)
+            yield time, msg
 
     def close(self) -> None:
         self._records.close()
@@ -95,7 +123,12 @@ class LinkSource(MessageSource):
     Bytes are parsed here rather than by the connection, so that every
     corrupt packet is counted ("crc", "bad_data") and none raises. A link
     that fails (a TCP peer gone, a serial adapter unplugged) is reopened
-    every REOPEN_AFTER_S while ticks keep coming.
+    every REOPEN_AFTER_S while ticks keep coming. A message more than
+    MAX_BACKSTEP_S behind the latest one yielded is skipped as
+    "time_backwards": a time far in the past would rewind every track and alert.
+
+    MultiLinkSource reads it from a thread of its own (_read, reopening
+    included) and parses what it read in the daemon's (_messages, counting).
     """
 
     live = True
@@ -104,11 +137,13 @@ class LinkSource(MessageSource):
         super().__init__(rejects)
         self.url = url
         self._closed = False
-        self._parser = _stream_parser()
-        # Receive times come from one wall-clock reading advanced by the
-        # monotonic clock: a system clock stepped back (NTP, an operator)
-        # would otherwise make every later message look an hour old.
-        self._epoch = clock.time() - clock.monotonic()
+        # Times the connection was dropped: bytes read before and after a drop belong to different streams.
+        self.drops = 0
+        self._parser, self._parser_drops = _stream_parser(), 0
+        # A COLLISION write from the daemon's thread must not iterate a UDP
+        # listener's peers while the reader thread adds to them.
+        self._io = threading.Lock()
+        self._epoch = _receive_epoch()
         self._connection = _connect(url)
         self._datagrams = isinstance(self._connection, (mavutil.mavudp, mavutil.mavmcast))
         self._reopen_at = 0.0
@@ -121,27 +156,44 @@ class LinkSource(MessageSource):
         while not self._closed:
             data = self._read()
             now = self.now()
-            for msg in self._parse(data):
-                if msg.get_type() == "BAD_DATA":
-                    self.rejects.add("crc" if "CRC" in msg.reason else "bad_data", msg.reason)
-                elif self._in_order(now):
+            for msg in self._messages(data, self.drops):
+                if self._in_order(now):
                     last_yield = now
                     yield now, msg
             if now - last_yield >= TICK_S and not self._closed:
                 last_yield = now
                 yield now, None
 
-    def _parse(self, data: bytes) -> list:
+    def _in_order(self, time: float) -> bool:
+        if self.latest_time is not None and time < self.latest_time - MAX_BACKSTEP_S:
+            self.rejects.add("time_backwards", f"{time:.3f} is {self.latest_time - time:.1f} s behind")
+            return False
+        if self.latest_time is None or time > self.latest_time:
+            self.latest_time = time
+        return True
+
+    def _messages(self, data: bytes, drops: int) -> list[mavlink.MAVLink_message]:
+        """The intact messages in `data`, read after the link's `drops`-th drop; corrupt ones are counted."""
         if not data:
             return []
-        if not self._datagrams:
-            return self._parser.parse_buffer(data) or []
-        # A datagram holds whole packets: what is left over is a broken
-        # packet, and must not swallow the start of the next datagram.
-        parser = _stream_parser()
-        messages = parser.parse_buffer(data) or []
-        if parser.buf_len():
-            self.rejects.add("bad_data", f"{parser.buf_len()} bytes of an incomplete packet in a datagram")
+        if self._datagrams:
+            # A datagram holds whole packets: what is left over is a broken
+            # packet, and must not swallow the start of the next datagram.
+            parser = _stream_parser()
+            parsed = parser.parse_buffer(data) or []
+            if parser.buf_len():
+                self.rejects.add("bad_data", f"{parser.buf_len()} bytes of an incomplete packet in a datagram")
+        else:
+            if drops != self._parser_drops:
+                # Bytes of the old connection cannot complete a packet of the new one.
+                self._parser, self._parser_drops = _stream_parser(), drops
+            parsed = self._parser.parse_buffer(data) or []
+        messages = []
+        for msg in parsed:
+            if msg.get_type() == "BAD_DATA":
+                self.rejects.add("crc" if "CRC" in msg.reason else "bad_data", msg.reason)
+            else:
+                messages.append(msg)
         return messages
 
     def _read(self) -> bytes:
@@ -157,10 +209,9 @@ class LinkSource(MessageSource):
         try:
             if not connection.select(TICK_S):
                 return b""
-            # pymavlink reports a lost TCP peer with print(): keep stdout for alerts.
-            with contextlib.redirect_stdout(sys.stderr):
+            with self._io:
                 data = connection.recv(READ_BYTES)
-            _forget_old_peers(connection)
+                _forget_old_peers(connection)
         except (OSError, ValueError) as exc:
             data, reason = b"", str(exc)
         else:
@@ -173,13 +224,14 @@ class LinkSource(MessageSource):
 
     def write(self, packet: bytes) -> None:
         """Write `packet` on the link (to its UDP peers of the last PEER_TIMEOUT_S); dropped while it is down."""
-        connection = self._connection
-        if connection is not None:
-            connection.write(packet)
+        with self._io:
+            if self._connection is not None:
+                self._connection.write(packet)
 
     def _drop_connection(self) -> None:
-        connection, self._connection = self._connection, None
-        self._parser = _stream_parser()  # bytes of the old link cannot complete a packet of the new one
+        with self._io:
+            connection, self._connection = self._connection, None
+            self.drops += 1
         self._reopen_at = clock.monotonic() + REOPEN_AFTER_S
         if connection is not None:
             with contextlib.suppress(OSError):
@@ -188,6 +240,136 @@ class LinkSource(MessageSource):
     def close(self) -> None:
         self._closed = True
         self._drop_connection()
+
+
+def link_urls(connect: str | Sequence[str]) -> tuple[str, ...]:
+    """The config's `connect` (one connection string, or several) as a tuple."""
+    urls = (connect,) if isinstance(connect, str) else tuple(connect)
+    if not urls:
+        raise ValueError("connect: no MAVLink link given")
+    return urls
+
+
+class MultiLinkSource:
+    """Live links read at once, as (time, message, link), `link` the 0-based index in `connect`.
+
+    Messages come in arrival order, on one clock, their time never going
+    back from one link to the next; ticks are (now, None, None), as from a
+    LinkSource. One thread per link waits on it (and reopens it when it
+    fails, so the other links keep going) and queues what it reads, stamped
+    with the receive time; the iterating thread parses, so that every count
+    in `rejects` is made on the daemon's thread. A daemon that falls behind
+    finds at most `max_queued` reads waiting: the ones past that are dropped
+    and counted as "input_overflow". write() sends on every link.
+
+    `connect` may instead be a single tlog path, replayed on its recorded
+    times as link 0. Use as a context manager or call close().
+    """
+
+    def __init__(self, connect: str | Sequence[str], rejects: Rejects, max_queued: int = MAX_QUEUED_READS) -> None:
+        urls = link_urls(connect)
+        self.rejects = rejects
+        self.latest_time: float | None = None
+        self.links: list[LinkSource] = []
+        self._tlog: TlogSource | None = None
+        self._closed = False
+        self._epoch = _receive_epoch()
+        self._inbox: queue.Queue[tuple[float, int, int, bytes]] = queue.Queue(max_queued)
+        # Reads dropped on a full inbox, per link: each written by its reader thread alone.
+        self._dropped = [0] * len(urls)
+        self._dropped_counted = [0] * len(urls)
+        self._readers: list[threading.Thread] = []
+        if any(_is_log_file(url) for url in urls):
+            if len(urls) > 1:
+                raise ValueError(f"a tlog can only be the one link of a run, not one of {len(urls)}: {', '.join(urls)}")
+            self._tlog = TlogSource(urls[0], rejects)
+            return
+        try:
+            for url in urls:
+                self.links.append(LinkSource(url, rejects))
+        except ValueError:
+            self.close()
+            raise
+        for index in range(len(urls)):
+            reader = threading.Thread(target=self._read_link, args=(index,), name=f"mavlink-link-{index}", daemon=True)
+            reader.start()
+            self._readers.append(reader)
+
+    @property
+    def live(self) -> bool:
+        return self._tlog is None
+
+    def now(self) -> float:
+        return self._epoch + clock.monotonic()
+
+    def __iter__(self) -> Iterator[tuple[float, mavlink.MAVLink_message | None, int | None]]:
+        if self._tlog is not None:
+            for time, msg in self._tlog:
+                yield time, msg, 0
+            return
+        last_yield = self.now()
+        while not self._closed:
+            try:
+                received, index, drops, data = self._inbox.get(timeout=max(0.0, last_yield + TICK_S - self.now()))
+            except queue.Empty:
+                pass
+            else:
+                # Readers stamp and queue independently, and a tick may pass a queued read: never go back.
+                time = received if self.latest_time is None else max(received, self.latest_time)
+                for msg in self.links[index]._messages(data, drops):
+                    self.latest_time = last_yield = time
+                    yield time, msg, index
+            self._count_dropped()
+            now = self.now()
+            if now - last_yield >= TICK_S and not self._closed:
+                self.latest_time = last_yield = now
+                yield now, None, None
+
+    def _read_link(self, index: int) -> None:
+        link = self.links[index]
+        while not self._closed:
+            data = link._read()
+            if data:
+                try:
+                    self._inbox.put_nowait((self.now(), index, link.drops, data))
+                except queue.Full:
+                    self._dropped[index] += 1
+
+    def _count_dropped(self) -> None:
+        for index, dropped in enumerate(self._dropped):
+            new = dropped - self._dropped_counted[index]
+            if new:
+                self._dropped_counted[index] = dropped
+                self.rejects.add("input_overflow", f"{self.links[index].url}: the daemon fell behind")
+                self.rejects.counts["input_overflow"] += new - 1  # add() counted the first
+
+    def write(self, packet: bytes) -> None:
+        """Write `packet` on every link (see LinkSource.write)."""
+        for link in self.links:
+            link.write(packet)
+
+    def close(self) -> None:
+        self._closed = True
+        if self._tlog is not None:
+            self._tlog.close()
+        for link in self.links:
+            link.close()
+        # A reader wakes within TICK_S; one stuck reopening a link (a TCP connect) is a daemon thread, left behind.
+        deadline = clock.monotonic() + 2 * TICK_S
+        for reader in self._readers:
+            reader.join(max(0.0, deadline - clock.monotonic()))
+
+    def __enter__(self) -> "MultiLinkSource":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _receive_epoch() -> float:
+    """Receive times are this plus the monotonic clock: one wall-clock reading, so that a system
+    clock stepped back (NTP, an operator) does not make every later message look an hour old."""
+    return clock.time() - clock.monotonic()
 
 
 def _forget_old_peers(connection) -> None:
@@ -220,10 +402,9 @@ def _connect(url: str):
     if comma and tail.isdigit():
         device, baud = head, int(tail)
     try:
-        # One TCP attempt (retries=0): pymavlink would otherwise sleep and retry, printing to stdout.
-        with contextlib.redirect_stdout(sys.stderr):
-            return mavutil.mavlink_connection(device, baud=baud, source_system=255, source_component=0,
-                                              autoreconnect=False, retries=0, udp_timeout=PEER_TIMEOUT_S)
+        # One TCP attempt (retries=0): pymavlink would otherwise sleep and retry.
+        return mavutil.mavlink_connection(device, baud=baud, source_system=255, source_component=0,
+                                          autoreconnect=False, retries=0, udp_timeout=PEER_TIMEOUT_S)
     except (OSError, ValueError, ImportError) as exc:
         raise ValueError(f"cannot open MAVLink connection {url!r}: {exc}") from None
 

@@ -243,3 +243,125 @@ def encode_global_position_int(system_id: int, lat_deg: float, lon_deg: float, a
         hdg=65535 if heading_deg is None else _scaled(heading_deg % 360.0, 100, "heading_deg") % 36000,
     )
     return _pack(msg, system_id, component_id, seq, mavlink1)
+
+
+# The F3411 "unknown" values of the Remote ID fields, as MAVLink carries them.
+_ODID_UNKNOWN_ALTITUDE_M = -1000.0
+_ODID_UNKNOWN_DIRECTION_CDEG = 36100
+_ODID_UNKNOWN_SPEED_CM_S = 25500
+_ODID_UNKNOWN_CLIMB_CM_S = 6300
+_ODID_UNKNOWN_TIMESTAMP_S = 65535.0
+_ODID_MAX_SPEED_CM_S = 25425
+_ODID_MAX_CLIMB_CM_S = 6200
+_ODID_FIELD_BYTES = 20
+_ODID_UUID_BYTES = 16
+
+
+def _odid_id_or_mac(id_or_mac: bytes) -> bytes:
+    if len(id_or_mac) > _ODID_FIELD_BYTES:
+        raise ValueError(f"id_or_mac must be at most {_ODID_FIELD_BYTES} bytes, got {len(id_or_mac)}")
+    return bytes(id_or_mac).ljust(_ODID_FIELD_BYTES, b"\x00")
+
+
+def _odid_hex(digits: str) -> bytes | None:
+    try:
+        return bytes.fromhex(digits)
+    except ValueError:
+        return None
+
+
+def _odid_uas_id(uas_id: str, id_type: int) -> bytes:
+    """The uas_id field for the text form that `remote_id` reads back (see its module notes)."""
+    if id_type == mavlink.MAV_ODID_ID_TYPE_UTM_ASSIGNED_UUID:
+        raw = _odid_hex(uas_id.replace("-", ""))
+        if raw is None or len(raw) != _ODID_UUID_BYTES:
+            raise ValueError(f"uas_id must be a UUID, got {uas_id!r}")
+    elif id_type == mavlink.MAV_ODID_ID_TYPE_SPECIFIC_SESSION_ID:
+        raw = _odid_hex(uas_id)
+        if raw is None:
+            raise ValueError(f"uas_id must be hex digits, got {uas_id!r}")
+    elif uas_id.isascii() and uas_id.isprintable():
+        raw = uas_id.encode("ascii")
+    else:
+        raise ValueError(f"uas_id must be printable ASCII, got {uas_id!r}")
+    if len(raw) > _ODID_FIELD_BYTES:
+        raise ValueError(f"uas_id must fit {_ODID_FIELD_BYTES} bytes, got {uas_id!r}")
+    return raw.ljust(_ODID_FIELD_BYTES, b"\x00")
+
+
+def encode_open_drone_id_basic_id(id_or_mac: bytes, uas_id: str, *,
+                                  id_type: int = mavlink.MAV_ODID_ID_TYPE_SERIAL_NUMBER,
+                                  ua_type: int = mavlink.MAV_ODID_UA_TYPE_HELICOPTER_OR_MULTIROTOR,
+                                  system_id: int = 1, component_id: int = mavlink.MAV_COMP_ID_ODID_TXRX_1,
+                                  seq: int = 0) -> bytes:
+    """One OPEN_DRONE_ID_BASIC_ID packet (MAVLink 2), as a Remote ID receiver relays it.
+
+    id_or_mac: the transmitter's MAC address or id, up to 20 bytes; empty (all
+    zero) for the Remote ID module of the sending system itself. uas_id: a
+    serial number or CAA registration in ASCII, a UUID in RFC 4122 text form
+    (id_type UTM_ASSIGNED_UUID), or a session id in hex (SPECIFIC_SESSION_ID).
+    """
+    msg = mavlink.MAVLink_open_drone_id_basic_id_message(
+        target_system=0,
+        target_component=0,
+        id_or_mac=_odid_id_or_mac(id_or_mac),
+        id_type=id_type,
+        ua_type=ua_type,
+        uas_id=_odid_uas_id(uas_id, id_type),
+    )
+    return _pack(msg, system_id, component_id, seq, False)
+
+
+def encode_open_drone_id_location(id_or_mac: bytes, lat_deg: float, lon_deg: float, *,
+                                  alt_barometric_m: float | None = None, alt_geodetic_m: float | None = None,
+                                  height_m: float | None = None,
+                                  height_reference: int = mavlink.MAV_ODID_HEIGHT_REF_OVER_TAKEOFF,
+                                  heading_deg: float | None = None, speed_ms: float | None = None,
+                                  climb_ms: float | None = None, status: int = mavlink.MAV_ODID_STATUS_AIRBORNE,
+                                  timestamp_s: float | None = None, system_id: int = 1,
+                                  component_id: int = mavlink.MAV_COMP_ID_ODID_TXRX_1, seq: int = 0) -> bytes:
+    """One OPEN_DRONE_ID_LOCATION packet (MAVLink 2), as a Remote ID receiver relays it.
+
+    id_or_mac: as for encode_open_drone_id_basic_id. lat_deg, lon_deg: WGS84
+    degrees (0, 0 is the standard's "unknown"). alt_barometric_m: pressure
+    altitude on 1013.25 hPa, metres. alt_geodetic_m: height above the WGS84
+    ellipsoid, metres. height_m: metres above take-off or ground, as
+    height_reference says. heading_deg: direction of movement, degrees true.
+    speed_ms: ground speed, m/s, at least 0. climb_ms: vertical speed, m/s,
+    positive up. timestamp_s: seconds past the UTC hour of the fix. Speeds
+    beyond the fields' range are written as their maximum, as the standard
+    says. None writes the standard's "unknown" value.
+    """
+    if speed_ms is not None and speed_ms < 0:
+        raise ValueError(f"speed_ms must not be negative, got {speed_ms!r}")
+    if timestamp_s is not None and not 0.0 <= timestamp_s <= 3600.0:
+        raise ValueError(f"timestamp_s must be seconds past the hour, 0 to 3600, got {timestamp_s!r}")
+    values = {"alt_barometric_m": alt_barometric_m, "alt_geodetic_m": alt_geodetic_m, "height_m": height_m}
+    for name, value in values.items():
+        if value is not None and not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+    msg = mavlink.MAVLink_open_drone_id_location_message(
+        target_system=0,
+        target_component=0,
+        id_or_mac=_odid_id_or_mac(id_or_mac),
+        status=status,
+        direction=(_ODID_UNKNOWN_DIRECTION_CDEG if heading_deg is None
+                   else _scaled(heading_deg % 360.0, 100, "heading_deg") % 36000),
+        speed_horizontal=(_ODID_UNKNOWN_SPEED_CM_S if speed_ms is None
+                          else min(_scaled(speed_ms, 100, "speed_ms"), _ODID_MAX_SPEED_CM_S)),
+        speed_vertical=(_ODID_UNKNOWN_CLIMB_CM_S if climb_ms is None
+                        else max(-_ODID_MAX_CLIMB_CM_S, min(_scaled(climb_ms, 100, "climb_ms"), _ODID_MAX_CLIMB_CM_S))),
+        latitude=_scaled(lat_deg, 1e7, "lat_deg"),
+        longitude=_scaled(lon_deg, 1e7, "lon_deg"),
+        altitude_barometric=_ODID_UNKNOWN_ALTITUDE_M if alt_barometric_m is None else alt_barometric_m,
+        altitude_geodetic=_ODID_UNKNOWN_ALTITUDE_M if alt_geodetic_m is None else alt_geodetic_m,
+        height_reference=height_reference,
+        height=_ODID_UNKNOWN_ALTITUDE_M if height_m is None else height_m,
+        horizontal_accuracy=mavlink.MAV_ODID_HOR_ACC_UNKNOWN,
+        vertical_accuracy=mavlink.MAV_ODID_VER_ACC_UNKNOWN,
+        barometer_accuracy=mavlink.MAV_ODID_VER_ACC_UNKNOWN,
+        speed_accuracy=mavlink.MAV_ODID_SPEED_ACC_UNKNOWN,
+        timestamp=_ODID_UNKNOWN_TIMESTAMP_S if timestamp_s is None else timestamp_s,
+        timestamp_accuracy=mavlink.MAV_ODID_TIME_ACC_UNKNOWN,
+    )
+    return _pack(msg, system_id, component_id, seq, False)

@@ -23,7 +23,7 @@ import numpy as np
 
 from utm_predict import geo
 from utm_predict.data import trajair
-from utm_predict.mavlink.decode import MAX_SPEED_MS
+from utm_predict.mavlink.fields import MAX_SPEED_MS
 from utm_predict.mavlink.tlog import TlogWriter, encode_adsb_vehicle
 
 SECONDS_PER_DAY = 86400.0

@@ -1,41 +1,50 @@
 """Where a trained model may be trusted, and the constant-velocity fallback outside it.
 
-A model trained on TrajAir knows KBTP traffic within about 5 km of the field
-and below 6,000 ft; anywhere else, or without the 11 s of gap-free history it
-was trained on, its output is an extrapolation nobody measured. Those
-aircraft are predicted by constant velocity instead, and each alert names
-the predictor that produced it.
+A model trained on TrajAir knows KBTP's manned fixed-wing traffic within
+about 5 km of the field and below 6,000 ft; anywhere else, for any other
+aircraft class (UAVs, rotorcraft, gliders, balloons), or without the 11 s of
+gap-free history it was trained on, its output is an extrapolation nobody
+measured. Those aircraft are predicted by constant velocity instead, and each
+alert names the predictor that produced it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from utm_predict.airspace import AircraftClass
 from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
-
-FEET = 0.3048
+from utm_predict.units import FOOT
 
 
 @dataclass(frozen=True)
 class ModelDomain:
-    """A cylinder in the model frame (km): radius around the frame origin and an altitude ceiling."""
+    """A cylinder in the model frame (km): radius around the frame origin and an altitude
+    ceiling, and the aircraft classes the model learnt."""
 
     radius_km: float
     ceiling_km: float
+    classes: frozenset[AircraftClass]
 
-    def contains(self, past_km: np.ndarray) -> np.ndarray:
-        """(A, T, 3) km pasts → (A,) bool, True when every past point lies inside."""
+    def contains(self, past_km: np.ndarray, classes: Sequence[AircraftClass]) -> np.ndarray:
+        """(A, T, 3) km pasts and A classes → (A,) bool, True when the class is known to the
+        model and every past point lies inside."""
         horizontal = np.hypot(past_km[..., 0], past_km[..., 1])
         inside = (horizontal <= self.radius_km) & (past_km[..., 2] > 0.0) & (past_km[..., 2] <= self.ceiling_km)
-        return inside.all(axis=-1)
+        known = np.fromiter((c in self.classes for c in classes), bool, len(classes))
+        return inside.all(axis=-1) & known
 
 
 # TrajAir kept traffic within 5 km of KBTP and below 6,000 ft MSL (shared/data/trajair README);
-# measured from the runway 08 threshold the farthest training point is 5.87 km away.
-TRAJAIR_KBTP = ModelDomain(radius_km=5.9, ceiling_km=6000 * FEET / 1000)
+# measured from the runway 08 threshold the farthest training point is 5.87 km away. Its
+# traffic is the ADS-B of a non-towered general-aviation field: manned fixed-wing aircraft,
+# many of them without an emitter category.
+TRAJAIR_KBTP = ModelDomain(radius_km=5.9, ceiling_km=6000 * FOOT / 1000, classes=frozenset({
+    AircraftClass.LIGHT, AircraftClass.SMALL, AircraftClass.LARGE, AircraftClass.UNKNOWN}))
 
 
 class GuardedPredictor:
@@ -50,16 +59,17 @@ class GuardedPredictor:
     def name(self) -> str:
         return self.model.name
 
-    def predict(self, batch: PastBatch, complete: np.ndarray, n_samples: int,
+    def predict(self, batch: PastBatch, complete: np.ndarray, classes: Sequence[AircraftClass], n_samples: int,
                 rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
         """Samples (A, n_samples, 120, 3) km and the name of the predictor used for each aircraft.
 
-        `complete` marks the aircraft whose 11 s history is real and gap-free.
+        `complete` marks the aircraft whose 11 s history is real and gap-free; `classes` says
+        what each aircraft is.
         """
         a = len(batch)
         if self.domain is None:
             return self.model.predict(batch, n_samples, rng), [self.model.name] * a
-        trusted = np.asarray(complete, bool) & self.domain.contains(batch.positions)
+        trusted = np.asarray(complete, bool) & self.domain.contains(batch.positions, classes)
         samples = np.empty((a, n_samples, FUTURE_STEPS, 3))
         if trusted.any():
             samples[trusted] = self.model.predict(_rows(batch, trusted), n_samples, rng)

@@ -1,0 +1,168 @@
+"""The airspace rules: what each aircraft is, who is on the ground, which pairs can conflict,
+the separation minima of each pair and when two tracks are one aircraft.
+
+Every rule that decides whether a pair of aircraft can be a conflict lives
+here. The daemon (tracking, conflict detection) and every scorer
+(`alert_quality`) call these functions, so an alert and the truth it is
+judged against always follow the same rules.
+
+The rules, in full:
+
+1. Class. Every aircraft has an `AircraftClass`: a UAV reporting on our own
+   MAVLink link (GLOBAL_POSITION_INT) or by Remote ID is a UAV; ADS-B traffic
+   takes the class of its emitter type (decode.py maps it).
+2. On the ground.
+   - A UAV: only when its own link says so (landed, disarmed, Remote ID
+     status "ground"), or when it reports a height above its take-off point
+     under `UAV_LANDED_HEIGHT_M` and does not move. Never from a height band:
+     small UAVs fly low and slow.
+   - Manned fixed-wing traffic (and unknown ADS-B traffic): slower than
+     `ground.max_speed_ms` and lower than `ground.max_height_m` above the
+     reference (pressure altitude is coarse, so the band is wide).
+   - Rotorcraft and balloons hover, so they count as on the ground only when
+     also nearly still (`ground.rotorcraft_max_speed_ms`).
+   - Surface vehicles and point obstacles are always on the ground.
+3. Pairs that are never a conflict: two aircraft on the ground; an aircraft
+   on the ground and a manned aircraft at field level (a take-off or landing
+   roll past it: runway traffic, which airborne separation does not govern);
+   two tracks of one aircraft (rule 5). Nothing else is excluded.
+4. Minima: `separation_uas` when neither aircraft is manned (UAV, surface
+   vehicle or obstacle against one another), `separation` for every pair
+   with a manned aircraft, unknown ADS-B traffic counting as manned.
+5. One aircraft, one track. Two tracks from different sources (our link,
+   Remote ID, ADS-B) are one aircraft when the config maps their ids
+   (`identity.same_aircraft`), or when neither declares a manned class and
+   they have stayed together (within `identity.fuse_horizontal_m`,
+   `fuse_vertical_m` and `fuse_speed_ms`) at every cycle since both were
+   tracked, for `identity.fuse_after_s`. While such a pair is still together
+   from its start it is "pending" and does not alert against itself. Two
+   aircraft that were ever apart are never fused: converging aircraft alert.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from utm_predict.config import Config, Ground, Identity, Separation
+
+# A UAV reporting less than this height above its take-off point, and slower than
+# UAV_STILL_SPEED_MS, sits on its pad: GNSS/baro height noise is about a metre.
+UAV_LANDED_HEIGHT_M = 1.5
+UAV_STILL_SPEED_MS = 0.5
+
+
+class AircraftClass(str, Enum):
+    UAV = "uav"
+    ROTORCRAFT = "rotorcraft"
+    GLIDER = "glider"  # gliders, ultralights, hang gliders, paragliders, parachutists
+    BALLOON = "balloon"  # lighter than air
+    LIGHT = "light"  # ADS-B "light": under 15,500 lb
+    SMALL = "small"  # 15,500 to 75,000 lb
+    LARGE = "large"  # over 75,000 lb, heavy, high vortex, high performance
+    SURFACE = "surface"  # surface vehicles
+    OBSTACLE = "obstacle"  # point obstacles
+    UNKNOWN = "unknown"  # ADS-B without an emitter category: treated as manned
+
+    @property
+    def manned(self) -> bool:
+        return self not in _NOT_MANNED
+
+    @property
+    def hovers(self) -> bool:
+        return self in (AircraftClass.ROTORCRAFT, AircraftClass.BALLOON)
+
+
+_NOT_MANNED = frozenset({AircraftClass.UAV, AircraftClass.SURFACE, AircraftClass.OBSTACLE})
+_ALWAYS_ON_GROUND = frozenset({AircraftClass.SURFACE, AircraftClass.OBSTACLE})
+
+
+@dataclass(frozen=True)
+class AirspaceState:
+    """Per-aircraft facts the pair rules read, at one time (all (A,) bool)."""
+
+    on_ground: np.ndarray
+    manned_at_field_level: np.ndarray  # manned and below ground.max_height_m, at any speed
+    manned: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.on_ground)
+
+
+class AirspaceRules:
+    """The rules above for one config's separation, UAS separation and ground settings."""
+
+    def __init__(self, separation: Separation, separation_uas: Separation, ground: Ground) -> None:
+        self.separation = separation
+        self.separation_uas = separation_uas
+        self.ground = ground
+        # The broad phase needs one volume that holds both.
+        self.widest = Separation(max(separation.horizontal_m, separation_uas.horizontal_m),
+                                 max(separation.vertical_m, separation_uas.vertical_m))
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "AirspaceRules":
+        return cls(cfg.separation, cfg.separation_uas, cfg.ground)
+
+    def state(self, classes: Sequence[AircraftClass], height_m: np.ndarray, speed_ms: np.ndarray,
+              reported_on_ground: np.ndarray, height_above_takeoff_m: np.ndarray) -> AirspaceState:
+        """Rule 2 for A aircraft.
+
+        height_m: (A,) m above the reference elevation. speed_ms: (A,) m/s, NaN when unknown
+        (an unknown speed is not slow). reported_on_ground: (A,) bool, the aircraft's own
+        link or Remote ID says it is on the ground. height_above_takeoff_m: (A,) m, NaN when
+        the aircraft does not report one.
+        """
+        height_m = np.asarray(height_m, dtype=float)
+        speed_ms = np.asarray(speed_ms, dtype=float)
+        uav = np.fromiter((c is AircraftClass.UAV for c in classes), bool, len(classes))
+        manned = np.fromiter((c.manned for c in classes), bool, len(classes))
+        hovers = np.fromiter((c.hovers for c in classes), bool, len(classes))
+        fixed = np.fromiter((c in _ALWAYS_ON_GROUND for c in classes), bool, len(classes))
+        with np.errstate(invalid="ignore"):
+            at_field_level = height_m < self.ground.max_height_m
+            max_speed = np.where(hovers, self.ground.rotorcraft_max_speed_ms, self.ground.max_speed_ms)
+            manned_on_ground = manned & at_field_level & (speed_ms < max_speed)
+            uav_on_ground = uav & (np.asarray(reported_on_ground, bool)
+                                   | ((np.asarray(height_above_takeoff_m, float) < UAV_LANDED_HEIGHT_M)
+                                      & (speed_ms < UAV_STILL_SPEED_MS)))
+        return AirspaceState(manned_on_ground | uav_on_ground | fixed, manned & at_field_level, manned)
+
+    def may_conflict(self, state: AirspaceState, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Rule 3 (without rule 5, which the tracker applies): (P,) bool for index pairs i, j."""
+        g, f = state.on_ground, state.manned_at_field_level
+        return ~((g[i] & g[j]) | (g[i] & f[j]) | (f[i] & g[j]))
+
+    def minima(self, state: AirspaceState, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rule 4: (horizontal m, vertical m), each (P,), for index pairs i, j."""
+        manned = state.manned[i] | state.manned[j]
+        return (np.where(manned, self.separation.horizontal_m, self.separation_uas.horizontal_m),
+                np.where(manned, self.separation.vertical_m, self.separation_uas.vertical_m))
+
+
+def may_fuse(aircraft_class: AircraftClass) -> bool:
+    """Whether a track of this class may be fused automatically: it does not declare itself manned.
+
+    Unknown ADS-B traffic may be a UAV's own ADS-B Out without an emitter category.
+    """
+    return aircraft_class is AircraftClass.UAV or aircraft_class is AircraftClass.UNKNOWN
+
+
+def may_be_one_aircraft(source_a: str, class_a: AircraftClass, source_b: str, class_b: AircraftClass) -> bool:
+    """Rule 5's precondition for automatic fusion: different sources, neither declares itself manned."""
+    return source_a != source_b and may_fuse(class_a) and may_fuse(class_b)
+
+
+def together(identity: Identity, gap_m: np.ndarray, velocity_gap_ms: np.ndarray) -> np.ndarray:
+    """Rule 5's test of one instant: (P, 3) position gaps, (P, 3) velocity gaps → (P,) bool."""
+    gap_m, velocity_gap_ms = np.asarray(gap_m, float), np.asarray(velocity_gap_ms, float)
+    return ((np.hypot(gap_m[:, 0], gap_m[:, 1]) <= identity.fuse_horizontal_m)
+            & (np.abs(gap_m[:, 2]) <= identity.fuse_vertical_m)
+            & (np.linalg.norm(velocity_gap_ms, axis=1) <= identity.fuse_speed_ms))
+
+
+# Which source's track survives a fusion: our own link is the most precise, then Remote ID.
+SOURCE_PRIORITY = {"own_uav": 0, "remote_id": 1, "adsb": 2}
