@@ -126,6 +126,10 @@ def test_a_take_off_roll_past_a_holding_aircraft_is_not_a_conflict_but_a_low_pas
     low_pass = [-600, 0, 70]
     (conflict,) = _detect([holding, low_pass], velocity, on_ground=(True, False), at_field_level=(True, False))
     assert conflict.current_los
+    # Only manned runway traffic is left out: a landed UAV beside the runway is judged against the roll.
+    (conflict,) = _detect([holding, rolling], velocity, on_ground=(True, False), at_field_level=(False, True),
+                          manned=(False, True))
+    assert conflict.current_los
 
 
 def test_two_uavs_are_held_to_the_uas_minima_and_a_uav_and_a_manned_aircraft_to_the_manned_ones() -> None:

@@ -74,16 +74,41 @@ def global_position_fields(draw, coordinate=None):
         hdg=draw(int_range(16, False)))
 
 
+def any_fields(draw, message_class) -> dict:
+    """Every field of `message_class` with any value its wire type holds (NaN and infinities for floats)."""
+    fields = {}
+    for name, length in zip(message_class.ordered_fieldnames, message_class.array_lengths):
+        kind = message_class.fieldtypes[message_class.fieldnames.index(name)]
+        if kind == "float":
+            value = st.floats(width=32)
+        elif kind == "char":
+            value = st.binary(max_size=length or 1)
+        else:
+            bits = int(kind.removeprefix("u").removeprefix("int").removesuffix("_t"))
+            value = int_range(bits, not kind.startswith("u"))
+        fields[name] = draw(st.lists(value, min_size=length, max_size=length) if length and kind != "char" else value)
+    return fields
+
+
+LINK_STATE_MESSAGES = (mavlink.MAVLink_open_drone_id_basic_id_message, mavlink.MAVLink_open_drone_id_location_message,
+                       mavlink.MAVLink_heartbeat_message, mavlink.MAVLink_extended_sys_state_message)
+
+
 @st.composite
 def packets(draw) -> bytes:
-    """One ADSB_VEHICLE or GLOBAL_POSITION_INT packet with any wire values, MAVLink 1 or 2."""
-    if draw(st.booleans()):
+    """One ADSB_VEHICLE, GLOBAL_POSITION_INT, Remote ID, HEARTBEAT or EXTENDED_SYS_STATE packet with any
+    wire values, MAVLink 1 or 2 (Remote ID only in 2: its ids do not fit MAVLink 1)."""
+    kind = draw(st.integers(0, 1 + len(LINK_STATE_MESSAGES)))
+    if kind == 0:
         msg = mavlink.MAVLink_adsb_vehicle_message(**draw(adsb_fields()))
-    else:
+    elif kind == 1:
         msg = mavlink.MAVLink_global_position_int_message(**draw(global_position_fields()))
+    else:
+        message_class = LINK_STATE_MESSAGES[kind - 2]
+        msg = message_class(**any_fields(draw, message_class))
     packer = mavlink.MAVLink(None, srcSystem=draw(int_range(8, False)), srcComponent=1)
     packer.seq = draw(int_range(8, False))
-    return bytes(msg.pack(packer, force_mavlink1=draw(st.booleans())))
+    return bytes(msg.pack(packer, force_mavlink1=draw(st.booleans()) and msg.id < 256))
 
 
 @st.composite

@@ -22,10 +22,12 @@ The rules, in full:
    - Rotorcraft and balloons hover, so they count as on the ground only when
      also nearly still (`ground.rotorcraft_max_speed_ms`).
    - Surface vehicles and point obstacles are always on the ground.
-3. Pairs that are never a conflict: two aircraft on the ground; an aircraft
-   on the ground and a manned aircraft at field level (a take-off or landing
-   roll past it: runway traffic, which airborne separation does not govern);
-   two tracks of one aircraft (rule 5). Nothing else is excluded.
+3. Pairs that are never a conflict: two aircraft on the ground; a manned
+   aircraft on the ground and a manned aircraft at field level (a take-off
+   or landing roll past it: runway traffic, which airborne separation does
+   not govern); two tracks of one aircraft (rule 5). Nothing else is
+   excluded: a UAV, even landed, against a manned aircraft on its take-off
+   roll is judged.
 4. Minima: `separation_uas` when neither aircraft is manned (UAV, surface
    vehicle or obstacle against one another), `separation` for every pair
    with a manned aircraft, unknown ADS-B traffic counting as manned.
@@ -134,7 +136,8 @@ class AirspaceRules:
     def may_conflict(self, state: AirspaceState, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """Rule 3 (without rule 5, which the tracker applies): (P,) bool for index pairs i, j."""
         g, f = state.on_ground, state.manned_at_field_level
-        return ~((g[i] & g[j]) | (g[i] & f[j]) | (f[i] & g[j]))
+        manned_on_ground = g & state.manned
+        return ~((g[i] & g[j]) | (manned_on_ground[i] & f[j]) | (f[i] & manned_on_ground[j]))
 
     def minima(self, state: AirspaceState, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rule 4: (horizontal m, vertical m), each (P,), for index pairs i, j."""

@@ -26,7 +26,7 @@ from utm_predict.config import Config
 from utm_predict.conflict import Conflict, ConflictDetector
 from utm_predict.mavlink import collision
 from utm_predict.mavlink.decode import Decoder
-from utm_predict.mavlink.source import open_source
+from utm_predict.mavlink.source import MultiLinkSource, open_source
 from utm_predict.mavlink.tlog import MAX_BACKSTEP_S
 from utm_predict.metrics import MetricsServer
 from utm_predict.predict.base import PastBatch, Predictor
@@ -150,9 +150,9 @@ class Daemon:
             return ConstantVelocityPredictor(), None
         return predictor, domain
 
-    def handle(self, time: float, msg, link: int = 0) -> None:
-        """One message (or None, a heartbeat of the live clock) at message time `time`, from
-        input link number `link` (0-based)."""
+    def handle(self, time: float, msg, link: int | None = 0) -> None:
+        """One message (or None, a heartbeat of the live clock, with link None) at message time
+        `time`, from input link number `link` (0-based)."""
         self.advance(time)
         if msg is None:
             return
@@ -322,13 +322,11 @@ def run_replay(cfg: Config, tlog_path: str, realtime: bool = False) -> int:
 
 
 def run_live(cfg: Config) -> int:
-    from utm_predict.mavlink.source import MultiLinkSource, link_urls
-
     daemon = build(cfg)
     stop = _StopFlag()
     stop.install()
     source = MultiLinkSource(cfg.connect, daemon.rejects)
-    log.info("listening on %s with predictor %s", ", ".join(link_urls(cfg.connect)), daemon.predictor.name)
+    log.info("listening on %s with predictor %s", ", ".join(cfg.connect), daemon.predictor.name)
     # Held while a message is handled, so that a metrics scrape reads the counters between messages.
     lock = threading.Lock()
     metrics = None

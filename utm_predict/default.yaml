@@ -87,8 +87,8 @@ hysteresis:
   raise_after_s: 0.0
 
 # Who is on the ground (utm_predict/airspace.py has every rule). Two aircraft on the ground
-# are never a conflict, nor is one on the ground and a manned aircraft below max_height_m
-# (a take-off or landing roll past it). A UAV is on the ground only when its own link says so
+# are never a conflict, nor is a manned aircraft on the ground and a manned one below
+# max_height_m (a take-off or landing roll past it). A UAV is on the ground only when its own link says so
 # (EXTENDED_SYS_STATE landed, HEARTBEAT disarmed, Remote ID status ground) or it reports a
 # height above its take-off point under 1.5 m without moving; never from these settings.
 ground:

@@ -365,3 +365,23 @@ def encode_open_drone_id_location(id_or_mac: bytes, lat_deg: float, lon_deg: flo
         timestamp_accuracy=mavlink.MAV_ODID_TIME_ACC_UNKNOWN,
     )
     return _pack(msg, system_id, component_id, seq, False)
+
+
+def encode_heartbeat(system_id: int, *, armed: bool, vehicle_type: int = mavlink.MAV_TYPE_QUADROTOR,
+                     autopilot: int = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, component_id: int = 1, seq: int = 0,
+                     mavlink1: bool = False) -> bytes:
+    """One HEARTBEAT packet, as the autopilot of vehicle `system_id` sends it, armed or not."""
+    msg = mavlink.MAVLink_heartbeat_message(
+        type=vehicle_type, autopilot=autopilot,
+        base_mode=mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0),
+        custom_mode=0, system_status=mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY,
+        mavlink_version=3)
+    return _pack(msg, system_id, component_id, seq, mavlink1)
+
+
+def encode_extended_sys_state(system_id: int, landed_state: int, *, component_id: int = 1, seq: int = 0,
+                              mavlink1: bool = False) -> bytes:
+    """One EXTENDED_SYS_STATE packet: `landed_state` is a MAV_LANDED_STATE (on ground, in air, ...)."""
+    msg = mavlink.MAVLink_extended_sys_state_message(vtol_state=mavlink.MAV_VTOL_STATE_UNDEFINED,
+                                                     landed_state=landed_state)
+    return _pack(msg, system_id, component_id, seq, mavlink1)
