@@ -32,12 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from utm_predict import alert_quality, config
+from utm_predict import config
+from utm_predict.offline import alert_quality
 from utm_predict.alerts import MemorySink
 from utm_predict.daemon import Daemon
-from utm_predict.data.trajair import SUBSETS
+from utm_predict.offline.trajair import SUBSETS
 from utm_predict.mavlink.source import open_source
-from utm_predict.mavlink.trajair_tlog import convert
+from utm_predict.offline.trajair_tlog import convert
 from utm_predict.predict.registry import load_predictor
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from utm_predict.data.trajair import SUBSETS, load_windows
-from utm_predict.evaluation import evaluate, format_table
+from utm_predict.offline.trajair import SUBSETS, load_windows
+from utm_predict.offline.evaluation import evaluate, format_table
 from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict.registry import load_predictor, shipped_checkpoint
 

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from utm_predict import evaluation
-from utm_predict.data.trajair import SUBSETS, load_windows
+from utm_predict.offline import evaluation
+from utm_predict.offline.trajair import SUBSETS, load_windows
 from utm_predict.predict import registry
 from utm_predict.predict.checkpoint import CheckpointError
 

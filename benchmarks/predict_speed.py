@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from utm_predict.data.trajair import load_windows
+from utm_predict.offline.trajair import load_windows
 from utm_predict.predict.base import PastBatch
 from utm_predict.predict.registry import load_predictor
 

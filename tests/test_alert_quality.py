@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from utm_predict import config, geo
-from utm_predict.alert_quality import score
+from utm_predict.offline.alert_quality import score
 from utm_predict.mavlink import TlogWriter, encode_adsb_vehicle, encode_global_position_int
 
 CFG = config.load()  # 609.6 m / 76.2 m, lookahead 120 s; ground below 15 m/s and 60 m

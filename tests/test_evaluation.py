@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from utm_predict import evaluation
+from utm_predict.offline import evaluation
 from utm_predict.cli import main
-from utm_predict.data.trajair import Windows, load_windows
+from utm_predict.offline.trajair import Windows, load_windows
 from utm_predict.predict.base import PastBatch
 from utm_predict.predict.cv import ConstantVelocityPredictor
 

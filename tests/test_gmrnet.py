@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from utm_predict.data.trajair import Windows
-from utm_predict.evaluation import evaluate
+from utm_predict.offline.trajair import Windows
+from utm_predict.offline.evaluation import evaluate
 from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict.base import FUTURE_STEPS, PastBatch
 from utm_predict.predict.gmrnet import GMRNetPredictor, GMRNetSettings, TrajAirNetPredictor, load_gmrnet
 from utm_predict.predict.guide import GuideConfig, GuideNet, integrate_accelerations
-from utm_predict.predict.guide_training import WindowTensors, scene_batches, split_by_scene
+from utm_predict.offline.guide_training import WindowTensors, scene_batches, split_by_scene
 from utm_predict.predict.registry import load_predictor
 
 FIXTURE = Path(__file__).parent / "fixtures" / "gmrnet_windows.npz"

@@ -10,7 +10,7 @@ import pytest
 from scipy.stats import multivariate_normal
 
 from utm_predict.cli import main
-from utm_predict.data.trajair import load_windows
+from utm_predict.offline.trajair import load_windows
 from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict.cv import ConstantVelocityPredictor
 from utm_predict.predict.gmr import GMRPredictor, GMRSettings

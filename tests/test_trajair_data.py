@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from utm_predict.data.trajair import WINDOW_FRAMES, concatenate, load_windows, read_rows, windows_from_rows
+from utm_predict.offline.trajair import WINDOW_FRAMES, concatenate, load_windows, read_rows, windows_from_rows
 
 FIXTURES = Path(__file__).parent / "fixtures"
 MINI = FIXTURES / "trajair_mini"

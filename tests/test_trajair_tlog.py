@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from utm_predict import geo
-from utm_predict.data.trajair import read_rows
+from utm_predict.offline.trajair import read_rows
 from utm_predict.mavlink import Decoder, open_source
-from utm_predict.mavlink.trajair_tlog import convert
+from utm_predict.offline.trajair_tlog import convert
 from utm_predict.rejects import Rejects
 
 FIXTURE = Path(__file__).parent / "fixtures" / "mavlink_trajair"  # 7days1 test group 24, frames 26720-26800

@@ -19,7 +19,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 import uas_scenes
 from uas_scenes import CFG, T0, Scene
-from utm_predict import alert_quality, config
+from utm_predict import config
+from utm_predict.offline import alert_quality
 from utm_predict.alerts import MemorySink
 from utm_predict.daemon import Daemon
 from utm_predict.mavlink import TlogWriter, encode_adsb_vehicle

@@ -117,7 +117,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             return daemon.run_live(cfg)
         return daemon.run_replay(cfg, args.tlog, realtime=args.realtime)
     if args.command == "score-alerts":
-        from utm_predict import alert_quality
+        from utm_predict.offline import alert_quality
 
         result = alert_quality.score(config_module.load(args.config, args.overrides), args.alerts, args.truth)
         print(result.table())
@@ -131,7 +131,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(f"sent {sent} messages to {args.to}")
         return 0
     if args.command == "convert-trajair":
-        from utm_predict.mavlink import trajair_tlog
+        from utm_predict.offline import trajair_tlog
 
         groups = [int(g) for g in args.groups.split(",")] if args.groups else None
         frames = tuple(int(f) for f in args.frames.split(":")) if args.frames else None
@@ -140,14 +140,14 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(summary)
         return 0
     if args.command == "evaluate":
-        from utm_predict import evaluation
+        from utm_predict.offline import evaluation
 
         evaluation.run(args.data, args.subset, args.split, args.predictor, args.checkpoint,
                        samples=args.samples, stride=args.stride, json_path=args.json,
                        plot_path=args.plot, seed=args.seed)
         return 0
     if args.command == "train":
-        from utm_predict import training
+        from utm_predict.offline import training
 
         options = dict(config_module.parse_assignment(o) for o in args.options)
         training.train(args.predictor, args.data, args.subsets.split(","), args.out,

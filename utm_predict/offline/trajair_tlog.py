@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from utm_predict import geo
-from utm_predict.data import trajair
+from utm_predict.offline import trajair
 from utm_predict.mavlink.fields import MAX_SPEED_MS
 from utm_predict.mavlink.tlog import TlogWriter, encode_adsb_vehicle
 

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from utm_predict.data.trajair import SUBSETS, Windows, concatenate, load_windows
+from utm_predict.offline.trajair import SUBSETS, Windows, concatenate, load_windows
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ def train_gmr(data_dir: str, subsets: list[str], out: str, stride: int | None, s
 def train_gmrnet(data_dir: str, subsets: list[str], out: str, stride: int | None, seed: int,
                  options: dict[str, Any]) -> Path:
     """Guide network (also TrajAir10), TrajAir1 network, then the GMR-net mixture, in one checkpoint."""
-    from utm_predict.predict import guide_training
+    from utm_predict.offline import guide_training
 
     settings = settings_from_options(guide_training.GMRNetTrainingOptions, options)
     stride = stride or 10

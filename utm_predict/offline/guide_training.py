@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from utm_predict.data.trajair import Windows
+from utm_predict.offline.trajair import Windows
 from utm_predict.predict.guide import GuideConfig, GuideNet
 
 log = logging.getLogger(__name__)
@@ -233,7 +233,7 @@ def train_gmrnet(windows: Windows, out: str | Path, options: GMRNetTrainingOptio
     Network state is saved after every epoch beside `out` (`<out>.guide-state.pt`,
     `<out>.trajair1-state.pt`): running the same command again resumes there.
     """
-    from utm_predict.evaluation import evaluate
+    from utm_predict.offline.evaluation import evaluate
     from utm_predict.predict import checkpoint as ckpt
     from utm_predict.predict.gmrnet import GMRNetPredictor, TrajAirNetPredictor
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from utm_predict.data.trajair import Windows, load_windows
+from utm_predict.offline.trajair import Windows, load_windows
 from utm_predict.predict.base import FUTURE_STEPS, Predictor
 
 TEN_SECOND_POINTS = np.arange(9, FUTURE_STEPS, 10)  # indices of t+10 … t+120 s
