@@ -1,38 +1,26 @@
 """Fit predictors on TrajAir train splits and write their checkpoints.
 
-`train(name, ...)` dispatches to the function registered for that predictor
-with `@trainer(name)`; each such function takes
-(data_dir, subsets, out, stride, seed, options) and returns the checkpoint path.
+`train(name, ...)` calls the trainer named in the predictor's registry entry
+(`predict.registry`); each trainer takes (data_dir, subsets, out, stride,
+seed, options) and returns the checkpoint path.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from utm_predict.offline.trajair import SUBSETS, Windows, concatenate, load_windows
+from utm_predict.predict import registry
 
 log = logging.getLogger(__name__)
-
-TrainFunction = Callable[[str, list[str], str, int | None, int, dict[str, Any]], Path]
-TRAINERS: dict[str, TrainFunction] = {}
-
-
-def trainer(name: str) -> Callable[[TrainFunction], TrainFunction]:
-    def register(function: TrainFunction) -> TrainFunction:
-        TRAINERS[name] = function
-        return function
-    return register
-
 
 def train(predictor: str, data_dir: str, subsets: list[str], out: str, stride: int | None = None, seed: int = 0,
           options: dict[str, Any] | None = None) -> Path:
     """Fit `predictor` on the train splits of `subsets` (pooled) and save a checkpoint at `out`."""
-    if predictor not in TRAINERS:
-        raise ValueError(f"no trainer for {predictor!r}; expected one of {', '.join(TRAINERS)}")
+    trainer = registry.trainer_of(predictor)
     unknown = [s for s in subsets if s not in SUBSETS]
     if unknown or not subsets:
         raise ValueError(f"unknown TrajAir subset(s) {unknown or subsets}; expected some of {', '.join(SUBSETS)}")
@@ -40,7 +28,7 @@ def train(predictor: str, data_dir: str, subsets: list[str], out: str, stride: i
     package_log = logging.getLogger("utm_predict")
     if package_log.getEffectiveLevel() > logging.INFO:
         package_log.setLevel(logging.INFO)
-    return TRAINERS[predictor](data_dir, list(subsets), out, stride, seed, dict(options or {}))
+    return trainer(data_dir, list(subsets), out, stride, seed, dict(options or {}))
 
 
 def train_windows(data_dir: str, subsets: list[str], stride: int) -> Windows:
@@ -71,7 +59,6 @@ def settings_from_options(settings_type: type, options: dict[str, Any]):
     return settings_type(**values)
 
 
-@trainer("gmr")
 def train_gmr(data_dir: str, subsets: list[str], out: str, stride: int | None, seed: int,
               options: dict[str, Any]) -> Path:
     from utm_predict.predict.gmr import GMRPredictor, GMRSettings
@@ -91,7 +78,6 @@ def train_gmr(data_dir: str, subsets: list[str], out: str, stride: int | None, s
     return path
 
 
-@trainer("gmrnet")
 def train_gmrnet(data_dir: str, subsets: list[str], out: str, stride: int | None, seed: int,
                  options: dict[str, Any]) -> Path:
     """Guide network (also TrajAir10), TrajAir1 network, then the GMR-net mixture, in one checkpoint."""

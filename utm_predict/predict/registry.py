@@ -1,13 +1,15 @@
 """Predictors by name: what the config's `predictor` key and `--predictor` select.
 
-Each name maps to a loader taking an optional checkpoint path (None: the model
-shipped in `utm_predict/models/`, where there is one). A new predictor adds
-one loader function and one LOADERS entry.
+Each name has one `PredictorEntry`: its loader (taking an optional checkpoint
+path, None for the model shipped in `utm_predict/models/`), its domain and its
+trainer. A new predictor adds one loader and one entry.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -62,28 +64,58 @@ def _load_network(name: str) -> Callable[[str | Path | None], Predictor]:
     return load
 
 
-LOADERS: dict[str, Callable[[str | Path | None], Predictor]] = {
-    "cv": _load_cv,
-    "gmr": _load_gmr,
-    "gmrnet": _load_network("gmrnet"),
-    "trajair10": _load_network("trajair10"),
-    "trajair1": _load_network("trajair1"),
-}
+@dataclass(frozen=True)
+class PredictorEntry:
+    """Everything about one predictor name: how to load it, where it may be trusted, how to train it.
+
+    load(checkpoint): a ready predictor; checkpoint None takes the shipped model.
+    domain: where its model was trained (None: it applies anywhere, as cv does).
+    trainer: the offline function that fits it, as "module:function" so the
+    daemon never imports training code; None when it cannot be trained.
+    """
+
+    name: str
+    load: Callable[[str | Path | None], Predictor]
+    domain: ModelDomain | None
+    trainer: str | None
+
+
+ENTRIES: dict[str, PredictorEntry] = {e.name: e for e in (
+    PredictorEntry("cv", _load_cv, None, None),
+    PredictorEntry("gmr", _load_gmr, TRAJAIR_KBTP, "utm_predict.offline.training:train_gmr"),
+    PredictorEntry("gmrnet", _load_network("gmrnet"), TRAJAIR_KBTP, "utm_predict.offline.training:train_gmrnet"),
+    # The TrajAirNet baselines live in GMR-net's checkpoint and are trained with it.
+    PredictorEntry("trajair10", _load_network("trajair10"), TRAJAIR_KBTP, None),
+    PredictorEntry("trajair1", _load_network("trajair1"), TRAJAIR_KBTP, None),
+)}
 
 
 def names() -> list[str]:
-    return list(LOADERS)
+    return list(ENTRIES)
+
+
+def entry(name: str) -> PredictorEntry:
+    try:
+        return ENTRIES[name]
+    except KeyError:
+        raise ValueError(f"unknown predictor {name!r}; expected one of {', '.join(ENTRIES)}") from None
 
 
 def load_predictor(name: str, checkpoint: str | Path | None = None) -> Predictor:
     """A ready predictor; `checkpoint` None takes the model shipped with the package."""
-    try:
-        loader = LOADERS[name]
-    except KeyError:
-        raise ValueError(f"unknown predictor {name!r}; expected one of {', '.join(LOADERS)}") from None
-    return loader(checkpoint)
+    return entry(name).load(checkpoint)
 
 
 def domain_of(name: str) -> ModelDomain | None:
-    """Where the named predictor was trained: every model here learnt KBTP from TrajAir."""
-    return None if name == "cv" else TRAJAIR_KBTP
+    """Where the named predictor's model was trained, None for one that applies anywhere."""
+    return entry(name).domain
+
+
+def trainer_of(name: str) -> Callable:
+    """The offline function that trains `name` (imported on demand)."""
+    target = entry(name).trainer
+    if target is None:
+        trainable = ", ".join(n for n, e in ENTRIES.items() if e.trainer)
+        raise ValueError(f"the {name} predictor is not trained on its own; trainable: {trainable}")
+    module, _, function = target.partition(":")
+    return getattr(importlib.import_module(module), function)
