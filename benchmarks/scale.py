@@ -52,11 +52,11 @@ class TiledAirfields:
         self.guarded = guarded
         self.name = guarded.name
 
-    def predict(self, batch: PastBatch, complete: np.ndarray, n_samples: int, rng: np.random.Generator):
+    def predict(self, batch: PastBatch, complete: np.ndarray, classes, n_samples: int, rng: np.random.Generator):
         offset = np.zeros((len(batch), 3))
         offset[:, :2] = np.round(batch.positions[:, -1, :2] / TILE_SPACING_KM) * TILE_SPACING_KM
         local = PastBatch(batch.positions - offset[:, None], batch.wind, batch.scene)
-        samples, used = self.guarded.predict(local, complete, n_samples, rng)
+        samples, used = self.guarded.predict(local, complete, classes, n_samples, rng)
         return samples + offset[:, None, None], used
 
 
