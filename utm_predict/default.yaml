@@ -60,16 +60,14 @@ separation_uas:
 # max_time_to_los_s reaches its min_probability. Losses beyond a level's horizon never count
 # for it. A pair gets the most severe level it meets; the first level decides when an alert
 # is raised. An alert reports the probability of the level it is at, the median first-loss
-# second over the sample pairs that lose separation (time_to_los_s) and the earliest. Its values, and clear_after_s and
-# tracking.drop_after_s, were chosen on the TrajAir train splits with
-# benchmarks/alert_quality.py (benchmarks/results/alert_quality_train.md): with GMR-net at
-# 1 nmi / 500 ft, 20 s and p >= 0.8 detect 945 of 1102 losses of separation (at most 946
-# with longer horizons or lower cut-offs) with 58 false alerts (164 to 1621 at horizons of
-# 60 s and more). A predicted time to loss is early (the first second any sample pair
-# loses separation), so the real loss is typically ~45 s away.
+# second over the sample pairs that lose separation (time_to_los_s) and the earliest.
+# The first level was chosen on the TrajAir train splits with benchmarks/alert_quality.py
+# (benchmarks/results/alert_quality_train.md, GMR-net at 1 nmi / 500 ft, clear_after_s 30,
+# tracking.drop_after_s 10): the most losses of separation detected within 0.3% of the best
+# of the grid (cut-offs 0.2-0.8, horizons 20-60 s), then the fewest false alerts.
 alert_levels:
   - name: caution
-    min_probability: 0.8
+    min_probability: 0.4
     max_time_to_los_s: 20
   - name: warning
     min_probability: 0.96
