@@ -320,36 +320,31 @@ class TrackTable:
     def _fuse(self, now: float) -> None:
         """Advance rule 5: note which candidate pairs are together, fuse those together long enough."""
         candidates = [t for t in self._tracks.values() if airspace.may_fuse(t.aircraft_class)]
-        if len(candidates) < 2:
-            self._together_since = {p: t for p, t in self._together_since.items()
-                                    if p[0] in self._tracks and p[1] in self._tracks}
-            return
-        x = np.array([t.kf.x + np.r_[(now - t.time) * t.kf.x[3:], np.zeros(3)] for t in candidates])
-        near = cKDTree(x[:, :2]).query_pairs(self.identity.fuse_horizontal_m, output_type="ndarray")
-        near = near[[airspace.may_be_one_aircraft(candidates[i].source, candidates[i].aircraft_class,
-                                                  candidates[j].source, candidates[j].aircraft_class)
-                     for i, j in near]] if len(near) else near.reshape(0, 2)
-        together = airspace.together(self.identity, x[near[:, 0], :3] - x[near[:, 1], :3],
-                                     x[near[:, 0], 3:] - x[near[:, 1], 3:]) if len(near) else np.zeros(0, bool)
-        now_together = set()
-        for (i, j), ok in zip(near.tolist(), together.tolist()):
-            a, b = candidates[i], candidates[j]
-            pair = tuple(sorted((a.aircraft_id, b.aircraft_id)))
-            if not ok or pair in self._apart:
+        together_now: dict[tuple[str, str], float] = {}  # pair → when the younger of the two began
+        if len(candidates) >= 2:
+            # Each candidate's state at `now`, extrapolated from its last update.
+            x = np.array([np.r_[t.kf.x[:3] + (now - t.time) * t.kf.x[3:], t.kf.x[3:]] for t in candidates])
+            near = cKDTree(x[:, :2]).query_pairs(self.identity.fuse_horizontal_m, output_type="ndarray")
+            near = near.reshape(-1, 2)
+            close = airspace.together(self.identity, x[near[:, 0], :3] - x[near[:, 1], :3],
+                                      x[near[:, 0], 3:] - x[near[:, 1], 3:])
+            for i, j in near[close].tolist():
+                a, b = candidates[i], candidates[j]
+                if airspace.may_be_one_aircraft(a.source, a.aircraft_class, b.source, b.aircraft_class):
+                    together_now[tuple(sorted((a.aircraft_id, b.aircraft_id)))] = max(a.first_time, b.first_time)
+        for pair, began in together_now.items():
+            if pair in self._apart or pair in self._together_since:
                 continue
-            now_together.add(pair)
-            if pair not in self._together_since:
-                began = max(a.first_time, b.first_time)
-                if now - began > PAIR_START_GRACE_S:
-                    self._apart.add(pair)  # they came together: two aircraft converging
-                    now_together.discard(pair)
-                    continue
+            if now - began > PAIR_START_GRACE_S:
+                self._apart.add(pair)  # they came together: two aircraft converging
+            else:
                 self._together_since[pair] = began
-        for pair in self._together_since.keys() - now_together:
-            self._apart.add(pair)
-        self._together_since = {p: t for p, t in self._together_since.items() if p in now_together}
+        # A pending pair that is apart now was two aircraft all along.
+        self._apart |= {p for p in self._together_since if p not in together_now
+                        and p[0] in self._tracks and p[1] in self._tracks}
+        self._together_since = {p: t for p, t in self._together_since.items() if p in together_now}
         for pair, began in list(self._together_since.items()):
-            if now - began >= self.identity.fuse_after_s and pair in self._together_since:
+            if pair in self._together_since and now - began >= self.identity.fuse_after_s:
                 self._merge(*pair)
 
     def _merge(self, a: str, b: str) -> None:

@@ -39,26 +39,25 @@ if TYPE_CHECKING:
 MAX_ICAO_ADDRESS = 0xFFFFFF
 MAX_WIND_MS = 100.0
 
-_E = mavlink
 EMITTER_CLASSES = {
-    _E.ADSB_EMITTER_TYPE_LIGHT: AircraftClass.LIGHT,
-    _E.ADSB_EMITTER_TYPE_SMALL: AircraftClass.SMALL,
-    _E.ADSB_EMITTER_TYPE_LARGE: AircraftClass.LARGE,
-    _E.ADSB_EMITTER_TYPE_HIGH_VORTEX_LARGE: AircraftClass.LARGE,
-    _E.ADSB_EMITTER_TYPE_HEAVY: AircraftClass.LARGE,
-    _E.ADSB_EMITTER_TYPE_HIGHLY_MANUV: AircraftClass.LARGE,
-    _E.ADSB_EMITTER_TYPE_ROTOCRAFT: AircraftClass.ROTORCRAFT,
-    _E.ADSB_EMITTER_TYPE_GLIDER: AircraftClass.GLIDER,
-    _E.ADSB_EMITTER_TYPE_ULTRA_LIGHT: AircraftClass.GLIDER,
-    _E.ADSB_EMITTER_TYPE_PARACHUTE: AircraftClass.GLIDER,
-    _E.ADSB_EMITTER_TYPE_LIGHTER_AIR: AircraftClass.BALLOON,
-    _E.ADSB_EMITTER_TYPE_UAV: AircraftClass.UAV,
-    _E.ADSB_EMITTER_TYPE_EMERGENCY_SURFACE: AircraftClass.SURFACE,
-    _E.ADSB_EMITTER_TYPE_SERVICE_SURFACE: AircraftClass.SURFACE,
-    _E.ADSB_EMITTER_TYPE_POINT_OBSTACLE: AircraftClass.OBSTACLE,
+    mavlink.ADSB_EMITTER_TYPE_LIGHT: AircraftClass.LIGHT,
+    mavlink.ADSB_EMITTER_TYPE_SMALL: AircraftClass.SMALL,
+    mavlink.ADSB_EMITTER_TYPE_LARGE: AircraftClass.LARGE,
+    mavlink.ADSB_EMITTER_TYPE_HIGH_VORTEX_LARGE: AircraftClass.LARGE,
+    mavlink.ADSB_EMITTER_TYPE_HEAVY: AircraftClass.LARGE,
+    mavlink.ADSB_EMITTER_TYPE_HIGHLY_MANUV: AircraftClass.LARGE,
+    mavlink.ADSB_EMITTER_TYPE_ROTOCRAFT: AircraftClass.ROTORCRAFT,
+    mavlink.ADSB_EMITTER_TYPE_GLIDER: AircraftClass.GLIDER,
+    mavlink.ADSB_EMITTER_TYPE_ULTRA_LIGHT: AircraftClass.GLIDER,
+    mavlink.ADSB_EMITTER_TYPE_PARACHUTE: AircraftClass.GLIDER,
+    mavlink.ADSB_EMITTER_TYPE_LIGHTER_AIR: AircraftClass.BALLOON,
+    mavlink.ADSB_EMITTER_TYPE_UAV: AircraftClass.UAV,
+    mavlink.ADSB_EMITTER_TYPE_EMERGENCY_SURFACE: AircraftClass.SURFACE,
+    mavlink.ADSB_EMITTER_TYPE_SERVICE_SURFACE: AircraftClass.SURFACE,
+    mavlink.ADSB_EMITTER_TYPE_POINT_OBSTACLE: AircraftClass.OBSTACLE,
 }  # the rest (no information, unassigned, space vehicle) are UNKNOWN
-LANDED_STATES = {_E.MAV_LANDED_STATE_ON_GROUND: True, _E.MAV_LANDED_STATE_IN_AIR: False,
-                 _E.MAV_LANDED_STATE_TAKEOFF: False, _E.MAV_LANDED_STATE_LANDING: False}
+LANDED_STATES = {mavlink.MAV_LANDED_STATE_ON_GROUND: True, mavlink.MAV_LANDED_STATE_IN_AIR: False,
+                 mavlink.MAV_LANDED_STATE_TAKEOFF: False, mavlink.MAV_LANDED_STATE_LANDING: False}
 
 
 def uav_id(system_id: int, link: int) -> str:
@@ -95,11 +94,16 @@ class Observation:
 
 
 class Decoder:
-    """Turns ADSB_VEHICLE and GLOBAL_POSITION_INT into Observations.
+    """Turns ADSB_VEHICLE, GLOBAL_POSITION_INT and OPEN_DRONE_ID_LOCATION into Observations.
 
     Messages that cannot give a trustworthy position are skipped and their
-    reason counted in `rejects`. Other known message types (HEARTBEAT, …)
-    are normal link traffic: they are tallied in `ignored`, not rejected.
+    reason counted in `rejects`. HEARTBEAT and EXTENDED_SYS_STATE update what
+    a UAV's link says of it; they and the other known message types are
+    normal link traffic, tallied in `ignored`, not rejected.
+
+    max_report_age_s: ADS-B reports heard longer ago than this (tslc) are rejected.
+    min_height_m: reports lower than this height above the reference are rejected.
+    geoid_height_m: the geoid undulation at the reference, for Remote ID's geodetic altitude.
     """
 
     def __init__(self, frame: geo.LocalFrame, rejects: Rejects, *, max_report_age_s: float = math.inf,
