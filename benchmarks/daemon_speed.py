@@ -55,7 +55,8 @@ def cycle_times(n_aircraft: int, cfg: config.Config, seconds: int = 30, seed: in
         started = time.perf_counter()
         here = position + velocity * second
         for i, aircraft in enumerate(ids):
-            daemon.tracks.update(Observation(aircraft, now - 0.5, here[i], velocity[i], "adsb", AircraftClass.UNKNOWN))
+            daemon.tracks.update(Observation(aircraft, now - 0.5, here[i], velocity[i], "adsb",
+                                             AircraftClass.UNKNOWN))
         daemon.cycle(now)
         durations.append(time.perf_counter() - started)
     # The first 11 cycles build the history; the steady state is what the daemon lives in.

@@ -104,7 +104,8 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int) ->
     for second in range(seconds):
         now = START_TIME + second
         for i, aircraft in enumerate(ids):
-            daemon.tracks.update(Observation(aircraft, now - 0.5, positions[i, second], velocity[i, second], "adsb", AircraftClass.UNKNOWN))
+            daemon.tracks.update(Observation(aircraft, now - 0.5, positions[i, second], velocity[i, second], "adsb",
+                                             AircraftClass.UNKNOWN))
         started = time.perf_counter()
         daemon.cycle(now)
         durations.append(time.perf_counter() - started)

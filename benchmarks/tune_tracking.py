@@ -28,14 +28,15 @@ import argparse
 import dataclasses
 import logging
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy.signal import savgol_filter
 
 from utm_predict import config
-from utm_predict.offline.trajair import SUBSETS, read_rows
 from utm_predict.airspace import AircraftClass, AirspaceRules
 from utm_predict.mavlink.decode import Observation
+from utm_predict.offline.trajair import SUBSETS, read_rows
 from utm_predict.rejects import Rejects
 from utm_predict.tracking import TrackTable
 
@@ -120,7 +121,7 @@ def rms_v(e: np.ndarray) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default="/work/shared/data/trajair")
+    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "trajair"))
     ap.add_argument("--split", default="train", choices=("train", "test"))
     ap.add_argument("--rows", type=int, default=20000, help="reports per experiment (runs are sampled)")
     ap.add_argument("--seed", type=int, default=0)

@@ -130,8 +130,8 @@ def own_remote_id(seconds: int = 90) -> Scene:
     for t in range(seconds):
         position, velocity = np.array([-200.0 + 10.0 * t, -300.0, 60.0]), np.array([10.0, 0.0, 0.0])
         scene.uav(2, t, position, velocity)
-        scene.remote_id(b"\x0a\x0b\x0c\x0d\x0e\x0f", "1581F5FKD229400XX", t + 0.6, position + 0.6 * velocity + [2, -1, 0],
-                        velocity)
+        heard = position + 0.6 * velocity + [2.0, -1.0, 0.0]  # 0.6 s later, a GNSS fix a few metres off
+        scene.remote_id(b"\x0a\x0b\x0c\x0d\x0e\x0f", "1581F5FKD229400XX", t + 0.6, heard, velocity)
     return scene
 
 

@@ -15,5 +15,6 @@ from utm_predict.mavlink.tlog import (TlogWriter, encode_adsb_vehicle, encode_ex
                                       encode_open_drone_id_location, read_tlog)
 
 __all__ = ["Decoder", "MessageSource", "Observation", "TlogWriter", "encode_adsb_vehicle",
-           "encode_extended_sys_state", "encode_global_position_int", "encode_heartbeat", "encode_open_drone_id_basic_id", "encode_open_drone_id_location",
+           "encode_extended_sys_state", "encode_global_position_int", "encode_heartbeat",
+           "encode_open_drone_id_basic_id", "encode_open_drone_id_location",
            "feed", "open_source", "read_tlog"]
