@@ -108,7 +108,7 @@ def row(subset: str, variant: Variant, predictor: str, f: dict) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "trajair")
-    parser.add_argument("--split", default="test", choices=("train", "test"))
+    parser.add_argument("--split", default="test", choices=("train", "test", "fit", "validation"))
     parser.add_argument("--predictors", default="cv,gmrnet")
     parser.add_argument("--subsets", default=",".join(SUBSETS))
     parser.add_argument("--cutoffs", default=None, help="comma-separated; default: the config's first level")
@@ -132,7 +132,7 @@ def main() -> int:
     variants = [Variant(t, c, h, z, r) for t in THRESHOLDS for c in cutoffs for h in clears for z in horizons
                 for r in raises]
     predictors = args.predictors.split(",")
-    out = args.out or ROOT / "benchmarks" / "results" / f"alert_quality{'_train' if args.split == 'train' else ''}.md"
+    out = args.out or ROOT / "benchmarks" / "results" / f"alert_quality{'' if args.split == 'test' else '_' + args.split}.md"
 
     scores: dict[tuple[Variant, str], list] = {}
     lines = []

@@ -1,19 +1,30 @@
-"""The GMR-net paper's table on this code: every registered predictor on the four TrajAir test subsets.
+"""The GMR-net paper's table on this code: every registered predictor on the four TrajAir test subsets,
+and the measures that matter for a conflict monitor.
 
     python benchmarks/paper_table.py [--data DIR] [--checkpoints DIR] [--out DIR]
+        [--subsets 7days1,7days2] [--predictors cv,gmr] [--max-windows N]
 
 Each predictor in the registry gets a row for its shipped model, and another
 for CHECKPOINTS/{predictor}_{subset}.pt where those exist (one fitted on each
 subset's train split, as in the paper); a predictor with neither is skipped.
-The per-subset gmr checkpoints come from
+A 12-point predictor (TrajAir10) gets one more row, its points drawn straight
+between them at 1 Hz (`evaluation.LinearAt1Hz`). The per-subset gmr
+checkpoints come from
 
     utm-predict train --predictor gmr --data DIR --subsets 7days1 \
         --out benchmarks/checkpoints/gmr_7days1.pt --option components=50
 
 Writes OUT/paper_table.md (rows predictors, columns 7days1-4, ADE and FDE in
-km, mean ± std over windows, best of 5, with published figures alongside),
-OUT/paper_table.json (every figure) and OUT/paper_horizon.png. Data: TrajAir
-(Patrikar et al., ICRA 2022); exits 0 with a note when it is not present.
+km, mean ± std over windows, best of 5, with published figures alongside;
+then ADE / FDE over the first 10, 20, 30, 60 and 120 s, best of 5 and of one
+sample; then the calibration of the predicted probability of losing
+separation within 20, 60 and 120 s at both thresholds, pooled over the
+subsets run), OUT/paper_table.json (every figure, calibration per subset and
+pooled), OUT/paper_horizon.png and OUT/paper_reliability.png. --subsets,
+--predictors and --max-windows (the first whole scenes of each subset, at
+most N windows) make a quick partial run; the note under the title says so.
+Data: TrajAir (Patrikar et al., ICRA 2022); exits 0 with a note when it is
+not present.
 """
 
 from __future__ import annotations
@@ -26,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from utm_predict.offline import evaluation
-from utm_predict.offline.trajair import SUBSETS, load_windows
+from utm_predict.offline import calibration, evaluation
+from utm_predict.offline.trajair import SUBSETS, Windows, load_windows
 from utm_predict.predict import registry
 from utm_predict.predict.checkpoint import CheckpointError
 
@@ -43,14 +54,23 @@ PUBLISHED = {
 }
 
 
-def candidates(checkpoint_dir: Path) -> list[tuple[str, str, Path | None]]:
+def candidates(checkpoint_dir: Path, names: list[str]) -> list[tuple[str, str, Path | None]]:
     """(row label, predictor name, per-subset checkpoint pattern or None for the shipped model)."""
     rows = []
-    for name in registry.names():
+    for name in names:
         if any((checkpoint_dir / f"{name}_{s}.pt").is_file() for s in SUBSETS):
             rows.append((f"{name} (per-subset fit)", name, checkpoint_dir / f"{name}_{{subset}}.pt"))
         rows.append((name if name == "cv" else f"{name} (shipped)", name, None))
     return rows
+
+
+def first_scenes(windows: Windows, max_windows: int | None) -> Windows:
+    """The first whole scenes holding at most `max_windows` windows (at least the first scene)."""
+    if max_windows is None or max_windows >= len(windows):
+        return windows
+    scene = windows.scene
+    keep = scene < scene[max_windows]  # scenes are sorted: those before the one window max_windows is in
+    return windows.subset(np.flatnonzero(keep if keep.any() else scene == scene[0]))
 
 
 def try_load(name: str, path: Path | None):
@@ -81,19 +101,95 @@ def cell(figures: evaluation.Figures, which: str) -> str:
     return f"{mean:.2f} ± {std:.2f}" + ("" if one_hz else " ¹")
 
 
-def markdown(results: dict[str, dict[str, evaluation.Figures]], sources: dict[str, dict[str, str]],
-             windows: dict[str, int], batch_timing: dict[str, float], args) -> str:
-    head = "| predictor | " + " | ".join(f"{s} ADE | {s} FDE" for s in SUBSETS) + " | s/step | s/step, 100×5 |"
-    rule = "|---|" + "---|---|" * len(SUBSETS) + "---|---|"
+def pooled_calibration(per_subset: dict[str, evaluation.Figures]) -> list[calibration.Calibration]:
+    """One predictor's calibration pooled over the subsets it was run on, per threshold and horizon."""
+    parts = [f.calibration for f in per_subset.values()]
+    return [calibration.pool([p[k] for p in parts]) for k in range(len(parts[0]))]
+
+
+def horizon_tables(results: dict[str, dict[str, evaluation.Figures]], subsets: list[str], samples: int) -> list[str]:
+    horizons = evaluation.HORIZONS_S
+    lines = ["## Over the first T s: ADE / FDE (km), 1 Hz grid", "",
+             (f"Best of {samples}: per window and per T the sample with the lowest mean error over t+1 … t+T, "
+              "and its error at t+T (the best sample is chosen for each T, so T = 120 s is the table above). "
+              "One sample: the expected error of a single sample, the mean over samples of each sample's "
+              "ADE / FDE, the error a monitor using every sample meets. Means over windows."), ""]
+    for subset in subsets:
+        rows = {name: per[subset] for name, per in results.items()
+                if subset in per and per[subset].ade_by_horizon is not None}
+        lines += [f"### {subset}", "",
+                  "| predictor | " + " | ".join(f"best {t} s" for t in horizons) + " | "
+                  + " | ".join(f"one sample {t} s" for t in horizons) + " |",
+                  "|---|" + "---|" * (2 * len(horizons))]
+        for name, f in rows.items():
+            best = [f"{a:.2f} / {d:.2f}" for a, d in zip(f.ade_by_horizon, f.fde_by_horizon)]
+            one = [f"{a:.2f} / {d:.2f}" for a, d in zip(f.sample_ade_by_horizon, f.sample_fde_by_horizon)]
+            lines.append(f"| {name} | " + " | ".join(best + one) + " |")
+        lines.append("")
+    return lines
+
+
+def calibration_tables(pooled: dict[str, list[calibration.Calibration]], subsets: list[str]) -> list[str]:
+    lines = ["## Probability of losing separation within T: calibration", "",
+             (f"Pooled over {', '.join(subsets)}. Every pair of aircraft of one scene (same start frame) that the "
+              "daemon's airspace rules compare at the present and that is not losing separation already; "
+              "predicted: the share of the S × S sample pairs whose first loss of separation comes within T "
+              "(`Conflict.probability_within`); observed: the recorded futures lose separation within T. "
+              "Brier score: mean (predicted − observed)², lower is better; base rate: the Brier score of "
+              "always predicting the observed frequency b, b(1 − b). A deterministic predictor (cv) has one "
+              "sample, so it says 0 or 1. Reliability diagrams: paper_reliability.png; bins in the JSON."), ""]
+    if not pooled:
+        return lines
+    first = next(iter(pooled.values()))
+    keys = list(dict.fromkeys(c.thresholds for c in first))
+    for thresholds in keys:
+        columns = [c for c in first if c.thresholds == thresholds]
+        lines += [f"### {thresholds} ({columns[0].horizontal_m:g} m / {columns[0].vertical_m:g} m)", "",
+                  "| predictor | " + " | ".join(f"Brier {c.horizon_s} s" for c in columns) + " |",
+                  "|---|" + "---|" * len(columns)]
+        for name, cs in pooled.items():
+            cells = ["—" if c.brier is None else f"{c.brier:.4f}" for c in cs if c.thresholds == thresholds]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("| base rate b(1 − b) | " + " | ".join(
+            "—" if c.brier_base_rate is None else f"{c.brier_base_rate:.4f}" for c in columns) + " |")
+        lines.append("| pairs, losses | " + " | ".join(f"{c.pairs}, {c.losses}" for c in columns) + " |")
+        lines += ["", (f"Left out: {columns[0].pairs_lost_now} pairs losing separation at the present, "
+                       f"{columns[0].pairs_not_compared} pairs the rules never compare (ground traffic)."), ""]
+        for c in columns:
+            lines += [f"Reliability within {c.horizon_s} s, mean prediction → observed frequency (pairs):", "",
+                      "| predicted | " + " | ".join(pooled) + " |", "|---|" + "---|" * len(pooled)]
+            same = [next(x for x in cs if (x.thresholds, x.horizon_s) == (thresholds, c.horizon_s))
+                    for cs in pooled.values()]
+            for k, b in enumerate(c.reliability):
+                bins = [x.reliability[k] for x in same]
+                if not any(x.pairs for x in bins):  # a bin no predictor used
+                    continue
+                span = "0" if b.high == 0 else f"({b.low:.1f}, {b.high:.1f}]"
+                cells = ["—" if not x.pairs else f"{x.mean_predicted:.2f} → {x.observed_frequency:.2f} ({x.pairs})"
+                         for x in bins]
+                lines.append(f"| {span} | " + " | ".join(cells) + " |")
+            lines.append("")
+    return lines
+
+
+def markdown(results: dict[str, dict[str, evaluation.Figures]], pooled: dict[str, list[calibration.Calibration]],
+             sources: dict[str, dict[str, str]], windows: dict[str, int], batch_timing: dict[str, float],
+             args) -> str:
+    subsets = args.subsets
+    head = "| predictor | " + " | ".join(f"{s} ADE | {s} FDE" for s in subsets) + " | s/step | s/step, 100×5 |"
+    rule = "|---|" + "---|---|" * len(subsets) + "---|---|"
+    partial = (f" Partial run: the first whole scenes of each subset, at most {args.max_windows} windows."
+               if args.max_windows is not None else "")
     lines = [
         "# TrajAir test subsets: ADE / FDE (km)",
         "",
-        f"Best of {args.samples} samples, mean ± std over windows; {evaluation.STRIDE_NOTE.format(stride=args.stride)} "
-        f"({', '.join(f'{s}: {windows[s]}' for s in SUBSETS)}). 1 Hz grid (t+1 … t+120 s) unless marked ¹ "
-        "(10 s grid, a 12-point predictor). s/step: predict() wall time / (windows × 120) over the whole "
-        "evaluation; s/step, 100×5: one predict() call on 100 aircraft × 5 samples (best of 5 calls, 7days1), "
-        "per aircraft-step; both on this machine. "
-        "Data: TrajAir (Patrikar et al., ICRA 2022).",
+        (f"Best of {args.samples} samples, mean ± std over windows; {evaluation.STRIDE_NOTE.format(stride=args.stride)} "
+         f"({', '.join(f'{s}: {windows[s]}' for s in subsets)}).{partial} 1 Hz grid (t+1 … t+120 s) unless marked ¹ "
+         "(10 s grid, a 12-point predictor; its row \"linear at 1 Hz\" draws its 12 points straight between "
+         "them and from the present, and is scored on the 1 Hz grid). s/step: predict() wall time / (windows × 120) "
+         "over the whole evaluation; s/step, 100×5: one predict() call on 100 aircraft × 5 samples (best of 5 calls, "
+         f"{subsets[0]}), per aircraft-step; both on this machine. "
+         "Data: TrajAir (Patrikar et al., ICRA 2022)."),
         "",
         "## Measured here",
         "",
@@ -102,7 +198,7 @@ def markdown(results: dict[str, dict[str, evaluation.Figures]], sources: dict[st
     ]
     for name, per_subset in results.items():
         cells = [f"{cell(per_subset[s], 'ade')} | {cell(per_subset[s], 'fde')}" if s in per_subset else "— | —"
-                 for s in SUBSETS]
+                 for s in subsets]
         step = np.mean([f.seconds_per_step for f in per_subset.values()])
         timing = f"{batch_timing[name]:.1e}" if name in batch_timing else "—"
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {step:.1e} | {timing} |")
@@ -114,19 +210,27 @@ def markdown(results: dict[str, dict[str, evaluation.Figures]], sources: dict[st
     for name, (ade, fde) in PUBLISHED.items():
         cells = [f"{a:.2f} | {'—' if f is None else f'{f:.2f}'}" for a, f in zip(ade, fde)]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    lines.append("")
+    lines += horizon_tables(results, subsets, args.samples)
+    lines += calibration_tables(pooled, subsets)
+    return "\n".join(lines).rstrip("\n") + "\n"
 
 
-def plot(results: dict[str, dict[str, evaluation.Figures]], path: Path, samples: int) -> None:
+def plot(results: dict[str, dict[str, evaluation.Figures]], path: Path, subsets: list[str], samples: int) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8), sharex=True, sharey=True)
-    for ax, subset in zip(axes.flat, SUBSETS):
+    columns = min(2, len(subsets))
+    rows = -(-len(subsets) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(5.5 * columns, 4 * rows), sharex=True, sharey=True,
+                             squeeze=False)
+    for ax, subset in zip(axes.flat, subsets):
         curves = {name: per[subset].horizon_error for name, per in results.items() if subset in per}
         evaluation.draw_horizon(ax, curves, f"{subset} test, best of {samples}")
+    for ax in axes.flat[len(subsets):]:
+        ax.set_visible(False)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -140,8 +244,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samples", type=int, default=5)
     parser.add_argument("--stride", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--subsets", default=",".join(SUBSETS), help="comma-separated test subsets (default all four)")
+    parser.add_argument("--predictors", default=",".join(registry.names()),
+                        help="comma-separated registry names (default all)")
+    parser.add_argument("--max-windows", type=int, default=None, metavar="N",
+                        help="score only the first whole scenes of each subset, at most N windows (quick runs)")
     args = parser.parse_args(argv)
-    if not all((args.data / s / "test").is_dir() for s in SUBSETS):
+    args.subsets = [s for s in args.subsets.split(",") if s]
+    names = [n for n in args.predictors.split(",") if n]
+    for subset in args.subsets:
+        if subset not in SUBSETS:
+            parser.error(f"unknown subset {subset!r}; expected some of {', '.join(SUBSETS)}")
+    unknown = [n for n in names if n not in registry.names()]
+    if unknown:
+        parser.error(f"unknown predictor {', '.join(unknown)}; expected some of {', '.join(registry.names())}")
+    if not args.subsets or not names or (args.max_windows is not None and args.max_windows < 1):
+        parser.error("need at least one subset, one predictor and --max-windows ≥ 1")
+    if not all((args.data / s / "test").is_dir() for s in args.subsets):
         print(f"TrajAir data not found under {args.data}; nothing measured")
         return 0
 
@@ -149,35 +268,44 @@ def main(argv: list[str] | None = None) -> int:
     sources: dict[str, dict[str, str]] = {}
     windows: dict[str, int] = {}
     batch_timing: dict[str, float] = {}
-    rows = candidates(args.checkpoints)
+    rows = candidates(args.checkpoints, names)
     shipped = {name: try_load(name, None) for _, name, pattern in rows if pattern is None}
     for label, name, pattern in rows:
         if pattern is None and shipped[name] is None:
             print(f"{label}: no shipped model, skipped")
-    for subset in SUBSETS:
-        test = load_windows(args.data, subset, "test", args.stride)
+    for subset in args.subsets:
+        test = first_scenes(load_windows(args.data, subset, "test", args.stride), args.max_windows)
         windows[subset] = len(test)
         for label, name, pattern in rows:
             path = Path(str(pattern).format(subset=subset)) if pattern is not None else None
             predictor = shipped[name] if path is None else try_load(name, path) if path.is_file() else None
             if predictor is None:
                 continue
-            figures = evaluation.evaluate(predictor, test, args.samples, np.random.default_rng(args.seed))
-            figures.predictor = label
-            results.setdefault(label, {})[subset] = figures
-            sources.setdefault(label, {})[subset] = (str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
-                                                     if path else "—" if name == "cv" else "shipped")
-            if subset == SUBSETS[0]:
-                batch_timing[label] = batch_seconds_per_step(predictor, test, samples=args.samples)
-            print(f"{label:<26} {subset}: ADE {cell(figures, 'ade')}  FDE {cell(figures, 'fde')}", flush=True)
+            source = (str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
+                      if path else "—" if name == "cv" else "shipped")
+            for row_label, row in evaluation.rows_of(predictor, label):
+                figures = evaluation.evaluate(row, test, args.samples, np.random.default_rng(args.seed))
+                figures.predictor = row_label
+                results.setdefault(row_label, {})[subset] = figures
+                sources.setdefault(row_label, {})[subset] = source
+                if subset == args.subsets[0]:
+                    batch_timing[row_label] = batch_seconds_per_step(row, test, samples=args.samples)
+                print(f"{row_label:<26} {subset}: ADE {cell(figures, 'ade')}  FDE {cell(figures, 'fde')}", flush=True)
 
+    # 12-point rows have no calibration: their "linear at 1 Hz" rows carry it.
+    pooled = {name: pooled_calibration(per) for name, per in results.items()
+              if all(f.calibration is not None for f in per.values())}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "paper_table.md").write_text(markdown(results, sources, windows, batch_timing, args))
+    (args.out / "paper_table.md").write_text(markdown(results, pooled, sources, windows, batch_timing, args))
     record = {"stride": args.stride, "samples": args.samples, "seed": args.seed, "windows": windows,
-              "checkpoints": sources, "seconds_per_step_100x5": batch_timing,
-              "results": {n: {s: asdict(f) for s, f in per.items()} for n, per in results.items()}}
+              "max_windows": args.max_windows, "checkpoints": sources, "seconds_per_step_100x5": batch_timing,
+              "results": {n: {s: asdict(f) for s, f in per.items()} for n, per in results.items()},
+              "calibration_pooled": {n: [asdict(c) for c in cs] for n, cs in pooled.items()}}
     (args.out / "paper_table.json").write_text(json.dumps(record, indent=2) + "\n")
-    plot(results, args.out / "paper_horizon.png", args.samples)
+    plot(results, args.out / "paper_horizon.png", args.subsets, args.samples)
+    if pooled:
+        calibration.plot_reliability(pooled, args.out / "paper_reliability.png",
+                                     f"TrajAir test, {', '.join(args.subsets)}, {args.samples} samples")
     print(f"wrote {args.out / 'paper_table.md'}")
     return 0
 

@@ -1,4 +1,5 @@
-"""ADE/FDE, best of N, grids, scene batching and the evaluate command."""
+"""ADE/FDE, best of N, grids, per-horizon and one-sample figures, 1 Hz interpolation of a 12-point
+predictor, scene batching and the evaluate command."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from utm_predict.offline import evaluation
 from utm_predict.cli import main
+from utm_predict.offline import evaluation
 from utm_predict.offline.trajair import Windows, load_windows
 from utm_predict.predict.base import PastBatch
 from utm_predict.predict.cv import ConstantVelocityPredictor
@@ -43,6 +44,22 @@ class OffsetPredictor:
         truth = self.windows.future[index]
         shift = np.zeros((n_samples, 1, 3))
         shift[:, 0, 0] = self.offsets[:n_samples]
+        return truth[:, None] + shift[None]
+
+
+class DriftPredictor:
+    """Truth shifted along x by `errors[s](t)` km for sample s at t+1 … t+120 s."""
+
+    name = "drift"
+    stochastic = True
+
+    def __init__(self, windows: Windows, errors: list[np.ndarray]) -> None:
+        self.windows, self.errors = windows, np.array(errors)
+
+    def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
+        truth = self.windows.future[np.flatnonzero(np.isin(self.windows.scene, batch.scene))]
+        shift = np.zeros((n_samples, 120, 3))
+        shift[..., 0] = self.errors[:n_samples]
         return truth[:, None] + shift[None]
 
 
@@ -120,3 +137,83 @@ def test_evaluate_command_writes_json_and_plot(tmp_path, capsys):
 def test_unknown_predictor_is_a_usage_error(capsys):
     assert main(["evaluate", "--data", str(MINI), "--subset", "7days1", "--predictor", "nope"]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+T = np.arange(1, 121)
+
+
+def test_per_horizon_figures_choose_the_best_sample_per_horizon():
+    # Sample 0 is 0.5 km off all along; sample 1 drifts 10 m/s. Sample 1 is best up to 60 s
+    # (its ADE over T s is 0.01 (T + 1) / 2), sample 0 over 120 s (0.5 against 0.605).
+    windows = straight_windows(6)
+    figures = evaluation.evaluate(DriftPredictor(windows, [np.full(120, 0.5), 0.01 * T]), windows, 2,
+                                  progress=False)
+    assert figures.horizons_s == [10, 20, 30, 60, 120]
+    assert figures.ade_by_horizon == pytest.approx([0.055, 0.105, 0.155, 0.305, 0.5])
+    assert figures.fde_by_horizon == pytest.approx([0.1, 0.2, 0.3, 0.6, 0.5])
+    # The expected error of one sample: the mean of the two samples' own figures.
+    assert figures.sample_ade_by_horizon == pytest.approx([(0.5 + 0.01 * (t + 1) / 2) / 2 for t in (10, 20, 30, 60, 120)])
+    assert figures.sample_fde_by_horizon == pytest.approx([(0.5 + 0.01 * t) / 2 for t in (10, 20, 30, 60, 120)])
+    # Over all 120 s the per-horizon figures are the benchmark's.
+    assert figures.ade_by_horizon[-1] == pytest.approx(figures.ade_1hz)
+    assert figures.fde_by_horizon[-1] == pytest.approx(figures.fde_1hz)
+
+
+def test_horizon_errors_by_hand():
+    errors = np.array([[[1.0, 1.0, 1.0], [0.0, 0.0, 4.0]]])  # one window, two samples, three seconds
+    best_ade, best_fde, one_ade, one_fde = evaluation.horizon_errors(errors, (1, 3))
+    assert best_ade.tolist() == [[0.0, 1.0]] and best_fde.tolist() == [[0.0, 1.0]]
+    assert one_ade.tolist() == [[0.5, pytest.approx(7 / 6)]] and one_fde.tolist() == [[0.5, 2.5]]
+
+
+def test_linear_at_1hz_reproduces_a_straight_line():
+    rng = np.random.default_rng(1)
+    present, velocity = rng.normal(size=(3, 3)), rng.normal(scale=0.05, size=(3, 2, 3))
+    line = present[:, None, None] + T[None, None, :, None] * velocity[:, :, None]  # (3, 2, 120, 3)
+    points = line[:, :, evaluation.TEN_SECOND_POINTS]
+    assert np.allclose(evaluation.linear_at_1hz(points, present), line, atol=1e-12)
+
+
+def test_linear_at_1hz_joins_the_present_and_the_points():
+    points = np.zeros((1, 1, 12, 3))
+    points[0, 0, :, 0] = np.arange(1, 13) ** 2  # x = 1, 4, 9 … at t+10, t+20, t+30 …
+    x = evaluation.linear_at_1hz(points, np.zeros((1, 3)))[0, 0, :, 0]
+    assert x[4] == pytest.approx(0.5) and x[9] == 1.0 and x[14] == pytest.approx(2.5) and x[19] == 4.0
+    assert x[119] == 144.0
+
+
+def test_twelve_point_predictor_gets_its_own_1hz_row():
+    windows = straight_windows(4)
+    predictor = OffsetPredictor(windows, [0.2], output_steps=12)
+    rows = evaluation.rows_of(predictor, "offset (shipped)")
+    assert [label for label, _ in rows] == ["offset (shipped)", "offset (shipped), linear at 1 Hz"]
+    figures = evaluation.evaluate(rows[1][1], windows, 1, progress=False)
+    assert figures.predictor == "offset, linear at 1 Hz" and figures.output_steps == 120
+    # 0.2 km off at every 10 s point, 0 at the present: 0.02 t km up to t+10, then 0.2 km.
+    assert figures.ade_1hz == pytest.approx((0.02 * T[:10].sum() + 110 * 0.2) / 120)
+    assert figures.fde_1hz == pytest.approx(0.2)
+    assert figures.ade_by_horizon[0] == pytest.approx(0.11) and figures.fde_by_horizon[0] == pytest.approx(0.2)
+    assert figures.calibration is not None
+    assert evaluation.rows_of(ConstantVelocityPredictor(), "cv")[0][0] == "cv"
+    with pytest.raises(ValueError, match="12-point"):
+        evaluation.LinearAt1Hz(ConstantVelocityPredictor())
+
+
+def test_twelve_point_rows_have_no_1hz_measures():
+    windows = straight_windows(4)
+    figures = evaluation.evaluate(OffsetPredictor(windows, [0.2], output_steps=12), windows, 1, progress=False)
+    assert figures.ade_by_horizon is None and figures.sample_fde_by_horizon is None and figures.calibration is None
+
+
+def test_run_writes_every_measure_and_the_reliability_plot(tmp_path, capsys):
+    json_path, reliability = tmp_path / "cv.json", tmp_path / "reliability.png"
+    results = evaluation.run(str(MINI), "7days1", "test", ["cv"], [], json_path=str(json_path),
+                             reliability_path=str(reliability))
+    out = capsys.readouterr().out
+    assert "over the first T s" in out and "Brier" in out
+    record = json.loads(json_path.read_text())["results"][0]
+    assert len(record["ade_by_horizon"]) == 5 and len(record["sample_fde_by_horizon"]) == 5
+    assert [(c["thresholds"], c["horizon_s"]) for c in record["calibration"]] == [
+        (name, t) for name in ("1 nmi / 500 ft", "2000 ft / 250 ft") for t in (20, 60, 120)]
+    assert record["calibration"][0]["pairs"] == results[0].calibration[0].pairs > 0
+    assert reliability.stat().st_size > 1000

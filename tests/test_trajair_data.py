@@ -122,3 +122,26 @@ def test_malformed_file_names_its_path(tmp_path):
 def test_paper_window_counts():
     counts = [len(load_windows(SHARED, s, "test", 10)) for s in ("7days1", "7days2", "7days3", "7days4")]
     assert counts == [7143, 2932, 1936, 3225]
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="TrajAir data not present")
+@pytest.mark.parametrize("subset", ["7days2", "7days4"])
+def test_validation_is_a_fixed_fifth_of_train_held_out_by_whole_groups(subset: str) -> None:
+    train, fit, validation = (read_rows(SHARED, subset, part) for part in ("train", "fit", "validation"))
+    assert len(fit) + len(validation) == len(train)
+    fit_groups, validation_groups = set(fit[:, 0]), set(validation[:, 0])
+    assert not fit_groups & validation_groups and fit_groups | validation_groups == set(train[:, 0])
+    assert 0.15 < len(validation) / len(train) < 0.25
+    # Two separate stretches of the week, each a run of consecutive groups.
+    groups = np.unique(train[:, 0])
+    held = np.isin(groups, list(validation_groups))
+    assert np.count_nonzero(np.diff(held.astype(int)) == 1) == 2
+    # Fixed: the same part on every read, windows included.
+    assert np.array_equal(read_rows(SHARED, subset, "validation"), validation)
+    windows = [len(load_windows(SHARED, subset, part)) for part in ("train", "fit", "validation")]
+    assert windows[1] + windows[2] == windows[0]
+
+
+def test_an_unknown_split_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown split"):
+        read_rows(MINI, "7days1", "check")

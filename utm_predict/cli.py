@@ -54,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("convert-trajair", help="turn TrajAir scenes into an ADSB_VEHICLE .tlog")
     p.add_argument("--data", required=True, metavar="DIR", help="TrajAir folder with 7days1 … 7days4")
     p.add_argument("--subset", required=True)
-    p.add_argument("--split", default="test", choices=("train", "test"))
+    p.add_argument("--split", default="test", choices=("train", "test", "fit", "validation"),
+                   help="test, train, or a part of train: fit or validation (default test)")
     p.add_argument("--groups", metavar="S,S,…", help="file groups (leading integer of the file names) to take; default all")
     p.add_argument("--frames", metavar="FIRST:LAST", help="frame range to take (inclusive)")
     p.add_argument("--start-time", type=float, default=1767225600.0,
@@ -64,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="ADE/FDE of predictors on TrajAir windows")
     p.add_argument("--data", required=True, metavar="DIR")
     p.add_argument("--subset", required=True)
-    p.add_argument("--split", default="test", choices=("train", "test"))
+    p.add_argument("--split", default="test", choices=("train", "test", "fit", "validation"),
+                   help="test, train, or a part of train: fit or validation (default test)")
     p.add_argument("--predictor", action="append", required=True, help="predictor name (repeatable)")
     p.add_argument("--checkpoint", action="append", default=[],
                    help="checkpoint per --predictor, in order (default: the shipped one)")
@@ -72,12 +74,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stride", type=int, default=10, help="window stride in frames (default 10, the benchmark)")
     p.add_argument("--json", metavar="FILE", help="write every figure as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="plot error against prediction horizon")
+    p.add_argument("--reliability-plot", metavar="FILE.png",
+                   help="plot predicted against observed probability of losing separation")
     p.add_argument("--seed", type=int, default=0)
 
     p = sub.add_parser("train", help="fit a predictor on TrajAir train splits")
     p.add_argument("--predictor", required=True, choices=("gmr", "gmrnet"))
     p.add_argument("--data", required=True, metavar="DIR")
     p.add_argument("--subsets", default="7days1,7days2,7days3,7days4")
+    p.add_argument("--split", default="train", choices=("train", "fit"),
+                   help="train (all of it) or fit (train less its validation part, to choose settings on)")
     p.add_argument("--out", required=True, metavar="PATH")
     p.add_argument("--stride", type=int, default=None, help="training window stride (default: the predictor's)")
     p.add_argument("--seed", type=int, default=0)
@@ -144,13 +150,13 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         evaluation.run(args.data, args.subset, args.split, args.predictor, args.checkpoint,
                        samples=args.samples, stride=args.stride, json_path=args.json,
-                       plot_path=args.plot, seed=args.seed)
+                       plot_path=args.plot, seed=args.seed, reliability_path=args.reliability_plot)
         return 0
     if args.command == "train":
         from utm_predict.offline import training
 
         options = dict(config_module.parse_assignment(o) for o in args.options)
-        training.train(args.predictor, args.data, args.subsets.split(","), args.out,
+        training.train(args.predictor, args.data, args.subsets.split(","), args.out, split=args.split,
                        stride=args.stride, seed=args.seed, options=options)
         return 0
     raise AssertionError(args.command)

@@ -1,4 +1,5 @@
-"""ADE/FDE of predictors on TrajAir windows, the way the benchmark papers count them.
+"""ADE/FDE of predictors on TrajAir windows, the way the benchmark papers count them,
+and the measures that matter for a conflict monitor.
 
 Errors are 3-D Euclidean distances in km between predicted and true
 positions. Best of N: per window, the sample with the lowest ADE is kept, and
@@ -10,10 +11,33 @@ its FDE (error at t+120 s) is reported with it. Two grids:
 A predictor whose attribute `output_steps` is 12 (TrajAir10) returns
 (A, S, 120, 3) with only the 10 s points meaningful; it gets 10 s grid
 figures only, and its best sample is chosen on that grid. Predictors without
-the attribute are taken as 1 Hz (120).
+the attribute are taken as 1 Hz (120). `LinearAt1Hz` turns such a predictor
+into a 1 Hz one that a user could build from it, its 12 points drawn straight
+between them and from the present (`linear_at_1hz`), scored as its own row
+with every 1 Hz figure.
+
+On the 1 Hz grid, over the first T s (T in HORIZONS_S; T = 120 s is the
+benchmark's ADE / FDE):
+
+    ADE_T / FDE_T, best of N   per window and per T, the sample with the lowest
+                               mean error over t+1 … t+T, and its error at t+T.
+                               The best sample is chosen for each T separately:
+                               each figure is then the benchmark's own rule on a
+                               T-second prediction, and a short-horizon figure does
+                               not depend on which sample happened to fit the rest
+                               of the two minutes. (`horizon_error`, the curve, keeps
+                               its meaning: the sample chosen on all 120 s.)
+    one sample                 the expected error of one sample: the mean over
+                               samples of each sample's ADE_T / FDE_T. A conflict
+                               monitor uses every sample, not the one an oracle
+                               would pick, so this is the error it meets.
+
+Calibration of the predicted probability of losing separation between the
+aircraft of one scene (`utm_predict.offline.calibration`) comes with every
+1 Hz predictor's figures.
 
 Predictor calls are batched by whole scenes, so a network that attends over
-an aircraft's neighbours sees all of them.
+an aircraft's neighbours sees all of them, and every pair of a scene is scored.
 """
 
 from __future__ import annotations
@@ -26,10 +50,13 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from utm_predict.offline import calibration
+from utm_predict.offline.calibration import Calibration
 from utm_predict.offline.trajair import Windows, load_windows
-from utm_predict.predict.base import FUTURE_STEPS, Predictor
+from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor
 
 TEN_SECOND_POINTS = np.arange(9, FUTURE_STEPS, 10)  # indices of t+10 … t+120 s
+HORIZONS_S = (10, 20, 30, 60, 120)
 BATCH_WINDOWS = 1024
 STRIDE_NOTE = "windows at stride {stride} counted from each scene's first frame"
 
@@ -51,6 +78,64 @@ def best_of_n(errors: np.ndarray, points: np.ndarray | slice = slice(None)) -> t
     return chosen[:, points].mean(axis=1), chosen[:, points][:, -1], chosen
 
 
+def horizon_errors(errors: np.ndarray, horizons_s: tuple[int, ...] = HORIZONS_S
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """ADE / FDE over the first T s of each horizon T (see the module doc).
+
+    errors (A, S, 120) on the 1 Hz grid → best-of-S ADE (A, H), its sample's
+    FDE (A, H), and the mean over samples of each sample's ADE (A, H) and FDE (A, H).
+    """
+    last = np.asarray(horizons_s) - 1
+    ade = errors.cumsum(axis=2)[:, :, last] / np.asarray(horizons_s)  # (A, S, H)
+    fde = errors[:, :, last]
+    best = ade.argmin(axis=1)[:, None]  # per window and horizon
+    return (np.take_along_axis(ade, best, 1)[:, 0], np.take_along_axis(fde, best, 1)[:, 0],
+            ade.mean(axis=1), fde.mean(axis=1))
+
+
+def linear_at_1hz(points: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """A 12-point prediction on the 1 Hz grid: (A, S, 12, 3) at t+10 … t+120 s and the
+    (A, 3) present → (A, S, 120, 3), straight lines from the present to t+10 and between points."""
+    step = FUTURE_STEPS // len(TEN_SECOND_POINTS)
+    t = np.arange(1, FUTURE_STEPS + 1)
+    left = (t - 1) // step  # knot before t; knot 0 is the present, knot k is t+10k
+    frac = (t - left * step) / step
+    weights = np.zeros((FUTURE_STEPS, len(TEN_SECOND_POINTS) + 1))
+    weights[np.arange(FUTURE_STEPS), left] = 1 - frac
+    weights[np.arange(FUTURE_STEPS), left + 1] = frac
+    knots = np.concatenate([np.broadcast_to(present[:, None, None], (*points.shape[:2], 1, 3)), points], axis=2)
+    return np.einsum("tk,askc->astc", weights, knots)
+
+
+LINEAR_SUFFIX = ", linear at 1 Hz"
+
+
+class LinearAt1Hz:
+    """A 12-point predictor made 1 Hz by `linear_at_1hz`: it reads only the predictor's
+    10 s points, whatever it puts between them."""
+
+    output_steps = FUTURE_STEPS
+
+    def __init__(self, inner: Predictor) -> None:
+        if getattr(inner, "output_steps", FUTURE_STEPS) != len(TEN_SECOND_POINTS):
+            raise ValueError(f"{inner.name} is not a {len(TEN_SECOND_POINTS)}-point predictor")
+        self.inner = inner
+        self.name = inner.name + LINEAR_SUFFIX
+        self.stochastic = inner.stochastic
+
+    def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
+        points = self.inner.predict(batch, n_samples, rng)[:, :, TEN_SECOND_POINTS]
+        return linear_at_1hz(points, batch.positions[:, -1])
+
+
+def rows_of(predictor: Predictor, label: str) -> list[tuple[str, Predictor]]:
+    """(row label, predictor to score): the predictor itself, and for a 12-point one also
+    its `LinearAt1Hz`, labelled `label` + LINEAR_SUFFIX."""
+    if getattr(predictor, "output_steps", FUTURE_STEPS) == len(TEN_SECOND_POINTS):
+        return [(label, predictor), (label + LINEAR_SUFFIX, LinearAt1Hz(predictor))]
+    return [(label, predictor)]
+
+
 def scene_batches(scene: np.ndarray, max_windows: int = BATCH_WINDOWS) -> list[slice]:
     """Slices of consecutive windows, each holding whole scenes and at most max_windows
     (unless one scene alone is bigger). `scene` must be sorted."""
@@ -69,7 +154,11 @@ def scene_batches(scene: np.ndarray, max_windows: int = BATCH_WINDOWS) -> list[s
 
 @dataclass
 class Figures:
-    """Every figure of one predictor on one window set (km, seconds)."""
+    """Every figure of one predictor on one window set (km, seconds); see the module doc.
+
+    The per-horizon lists follow `horizons_s`; they and `calibration` are None
+    for a 12-point predictor (score its `LinearAt1Hz` for them).
+    """
 
     predictor: str
     windows: int
@@ -86,6 +175,12 @@ class Figures:
     predict_seconds: float
     seconds_per_step: float  # predict() wall time / (windows × 120)
     horizon_error: list[float | None]  # mean error of the best sample at t+1 … t+120 (None off its grid)
+    horizons_s: list[int]
+    ade_by_horizon: list[float] | None  # best of N over the first T s, the best sample chosen per T
+    fde_by_horizon: list[float] | None  # error at t+T of that sample
+    sample_ade_by_horizon: list[float] | None  # expected ADE over the first T s of one sample
+    sample_fde_by_horizon: list[float] | None  # expected error at t+T of one sample
+    calibration: list[Calibration] | None  # per threshold and horizon (calibration.HORIZONS_S)
 
 
 def evaluate(predictor: Predictor, windows: Windows, n_samples: int = 5, rng: np.random.Generator | None = None,
@@ -103,7 +198,9 @@ def evaluate(predictor: Predictor, windows: Windows, n_samples: int = 5, rng: np
 
     n = len(windows)
     ade1, fde1, ade10, fde10 = (np.empty(n) for _ in range(4))
+    by_horizon = np.empty((4, n, len(HORIZONS_S)))  # best ADE, its FDE, one-sample ADE, one-sample FDE
     curve = np.empty((n, FUTURE_STEPS))
+    pairs = calibration.PairCalibration() if one_hz else None
     predict_seconds = 0.0
     for part in tqdm(scene_batches(windows.scene, batch_windows), desc=predictor.name, disable=not progress,
                      leave=False):
@@ -118,6 +215,8 @@ def evaluate(predictor: Predictor, windows: Windows, n_samples: int = 5, rng: np
         ade10[part], fde10[part], chosen10 = best_of_n(errors, TEN_SECOND_POINTS)
         if one_hz:
             ade1[part], fde1[part], curve[part] = best_of_n(errors)
+            by_horizon[:, part] = horizon_errors(errors)
+            pairs.add(windows.past[part], windows.future[part], windows.scene[part], samples)
         else:
             curve[part] = chosen10
 
@@ -125,6 +224,7 @@ def evaluate(predictor: Predictor, windows: Windows, n_samples: int = 5, rng: np
         horizon = curve.mean(axis=0).tolist()
     else:
         horizon = [float(curve[:, i].mean()) if i in TEN_SECOND_POINTS else None for i in range(FUTURE_STEPS)]
+    per_horizon = by_horizon.mean(axis=1).tolist() if one_hz else [None] * 4
     return Figures(
         predictor=predictor.name, windows=n, samples=n_samples, output_steps=output_steps,
         ade_1hz=float(ade1.mean()) if one_hz else None, ade_1hz_std=float(ade1.std()) if one_hz else None,
@@ -132,7 +232,10 @@ def evaluate(predictor: Predictor, windows: Windows, n_samples: int = 5, rng: np
         ade_10s=float(ade10.mean()), ade_10s_std=float(ade10.std()),
         fde_10s=float(fde10.mean()), fde_10s_std=float(fde10.std()),
         predict_seconds=predict_seconds, seconds_per_step=predict_seconds / (n * FUTURE_STEPS),
-        horizon_error=horizon,
+        horizon_error=horizon, horizons_s=list(HORIZONS_S),
+        ade_by_horizon=per_horizon[0], fde_by_horizon=per_horizon[1],
+        sample_ade_by_horizon=per_horizon[2], sample_fde_by_horizon=per_horizon[3],
+        calibration=pairs.results() if one_hz else None,
     )
 
 
@@ -140,13 +243,41 @@ def _pm(mean: float | None, std: float | None) -> str:
     return "—" if mean is None else f"{mean:.3f} ± {std:.3f}"
 
 
+def _pair(a: float | None, b: float | None) -> str:
+    return "—" if a is None else f"{a:.3f} / {b:.3f}"
+
+
 def format_table(results: list[Figures], title: str) -> str:
-    head = f"{'predictor':<12} {'windows':>7}  {'ADE 1 Hz':>15} {'FDE 1 Hz':>15}  {'ADE 10 s':>15} {'FDE 10 s':>15}  {'s/step':>9}"
+    """The benchmark figures, the per-horizon ones and calibration, as plain-text tables."""
+    width = max(12, *(len(r.predictor) for r in results))
+    head = (f"{'predictor':<{width}} {'windows':>7}  {'ADE 1 Hz':>15} {'FDE 1 Hz':>15}  {'ADE 10 s':>15} "
+            f"{'FDE 10 s':>15}  {'s/step':>9}")
     lines = [title, head, "-" * len(head)]
     for r in results:
-        lines.append(f"{r.predictor:<12} {r.windows:>7}  {_pm(r.ade_1hz, r.ade_1hz_std):>15} "
+        lines.append(f"{r.predictor:<{width}} {r.windows:>7}  {_pm(r.ade_1hz, r.ade_1hz_std):>15} "
                      f"{_pm(r.fde_1hz, r.fde_1hz_std):>15}  {_pm(r.ade_10s, r.ade_10s_std):>15} "
                      f"{_pm(r.fde_10s, r.fde_10s_std):>15}  {r.seconds_per_step:>9.2e}")
+    scored = [r for r in results if r.ade_by_horizon is not None]
+    if not scored:
+        return "\n".join(lines)
+    for label, ade, fde in (("best of N, the best sample chosen per T", "ade_by_horizon", "fde_by_horizon"),
+                            ("one sample, the mean over samples", "sample_ade_by_horizon", "sample_fde_by_horizon")):
+        lines += ["", f"ADE / FDE over the first T s, {label}, km"]
+        head = f"{'predictor':<{width}} " + " ".join(f"{f'{t} s':>15}" for t in HORIZONS_S)
+        lines += [head, "-" * len(head)]
+        for r in scored:
+            cells = " ".join(f"{_pair(a, f):>15}" for a, f in zip(getattr(r, ade), getattr(r, fde)))
+            lines.append(f"{r.predictor:<{width}} {cells}")
+    lines += ["", "Loss of separation within T: Brier score (base-rate reference b(1 − b)), scored pairs, losses"]
+    keys = list(dict.fromkeys((c.thresholds, c.horizon_s) for c in scored[0].calibration))
+    head = f"{'predictor':<{width}} " + " ".join(f"{f'{k[0]}, {k[1]} s':>24}" for k in keys)
+    lines += [head, "-" * len(head)]
+    for r in scored:
+        cells = " ".join(f"{'—' if c.brier is None else f'{c.brier:.4f} ({c.brier_base_rate:.4f})':>24}"
+                         for c in r.calibration)
+        lines.append(f"{r.predictor:<{width}} {cells}")
+    first = scored[0].calibration
+    lines.append(f"{'pairs, losses':<{width}} " + " ".join(f"{f'{c.pairs}, {c.losses}':>24}" for c in first))
     return "\n".join(lines)
 
 
@@ -183,8 +314,9 @@ def plot_horizon(curves: dict[str, list[float | None]], path: str | Path, title:
 
 def run(data_dir: str, subset: str, split: str, predictors: list[str], checkpoints: list[str],
         samples: int = 5, stride: int = 10, json_path: str | None = None, plot_path: str | None = None,
-        seed: int = 0) -> list[Figures]:
-    """The `utm-predict evaluate` command: load, score, print, and optionally write JSON and a plot."""
+        seed: int = 0, reliability_path: str | None = None) -> list[Figures]:
+    """The `utm-predict evaluate` command: load, score, print, and optionally write JSON, the horizon
+    plot and the reliability diagrams. A 12-point predictor also gets its `LinearAt1Hz` row."""
     from utm_predict.predict.registry import load_predictor
 
     if len(checkpoints) > len(predictors):
@@ -192,14 +324,18 @@ def run(data_dir: str, subset: str, split: str, predictors: list[str], checkpoin
     # An empty --checkpoint keeps a predictor's place in the list and takes its shipped model.
     paths = [c or None for c in checkpoints] + [None] * (len(predictors) - len(checkpoints))
     loaded = [load_predictor(name, checkpoint=path) for name, path in zip(predictors, paths)]
+    # One predictor with several checkpoints: tell the rows apart.
+    labels = [f"{name} ({Path(path).stem if path else 'shipped'})" if predictors.count(name) > 1 else p.name
+              for p, name, path in zip(loaded, predictors, paths)]
     windows = load_windows(data_dir, subset, split, stride)
     if len(windows) == 0:
         raise ValueError(f"{subset}/{split} has no complete 131-frame window")
-    # Each predictor draws from its own generator seeded alike, so figures do not depend on the order given.
-    results = [evaluate(p, windows, samples, np.random.default_rng(seed)) for p in loaded]
-    for r, name, path in zip(results, predictors, paths):
-        if predictors.count(name) > 1:  # one predictor with several checkpoints: tell the rows apart
-            r.predictor = f"{name} ({Path(path).stem if path else 'shipped'})"
+    results = []
+    for p, label in zip(loaded, labels):
+        for row_label, row in rows_of(p, label):
+            # Each row draws from its own generator seeded alike, so figures do not depend on the order given.
+            results.append(evaluate(row, windows, samples, np.random.default_rng(seed)))
+            results[-1].predictor = row_label
     title = (f"TrajAir {subset}/{split}: {len(windows)} {STRIDE_NOTE.format(stride=stride)}; "
              f"best of {samples}, km")
     print(format_table(results, title))
@@ -212,4 +348,7 @@ def run(data_dir: str, subset: str, split: str, predictors: list[str], checkpoin
     if plot_path:
         plot_horizon({r.predictor: r.horizon_error for r in results}, plot_path,
                      f"TrajAir {subset}/{split}, best of {samples}")
+    if reliability_path:
+        calibration.plot_reliability({r.predictor: r.calibration for r in results if r.calibration},
+                                     reliability_path, f"TrajAir {subset}/{split}, {samples} samples")
     return results

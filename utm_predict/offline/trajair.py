@@ -48,17 +48,26 @@ class Windows:
 
 
 SPLITS = ("train", "test")
+# The train split's two parts: every choice is made on "validation", after fitting on "fit".
+TRAIN_PARTS = ("fit", "validation")
 SUBSETS = ("7days1", "7days2", "7days3", "7days4")
+# Validation: the train split's file groups in time order, cut into VALIDATION_BLOCKS blocks
+# of about equal rows, and the blocks whose index is VALIDATION_EVERY - 1 modulo
+# VALIDATION_EVERY (the 5th and the 10th: a fifth of the rows, from two separate stretches of
+# the week). Whole groups only: a group is a stretch of traffic cut where the airspace is
+# empty, so no flight, and no neighbouring minute of one, sits on both sides.
+VALIDATION_BLOCKS = 10
+VALIDATION_EVERY = 5
 ROW_FIELDS = ("group", "frame", "aircraft", "x", "y", "z", "wind_x", "wind_y")
 
 
 def split_files(data_dir: str | Path, subset: str, split: str) -> list[Path]:
-    """The segment files of one subset and split, sorted by name."""
+    """The segment files of one subset and split (a train part reads the train files), sorted by name."""
     if subset not in SUBSETS:
         raise ValueError(f"unknown TrajAir subset {subset!r}; expected one of {', '.join(SUBSETS)}")
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; expected train or test")
-    folder = Path(data_dir) / subset / split
+    if split not in SPLITS + TRAIN_PARTS:
+        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS + TRAIN_PARTS)}")
+    folder = Path(data_dir) / subset / ("train" if split in TRAIN_PARTS else split)
     if not folder.is_dir():
         raise FileNotFoundError(f"TrajAir split folder not found: {folder}")
     return sorted(folder.glob("*.txt"))
@@ -78,7 +87,8 @@ def _parse_file(path: Path) -> np.ndarray:
 
 
 def read_rows(data_dir: str | Path, subset: str, split: str) -> np.ndarray:
-    """All rows of a split as a (R, 8) float array with columns ROW_FIELDS.
+    """All rows of a split (train, test) or train part (fit, validation) as a (R, 8) float
+    array with columns ROW_FIELDS.
 
     `group` is the leading integer S of the file name: frames are comparable
     only within one group. Rows are sorted by (group, aircraft, frame) with
@@ -99,7 +109,18 @@ def read_rows(data_dir: str | Path, subset: str, split: str) -> np.ndarray:
     rows = rows[order]
     keep = np.ones(len(rows), dtype=bool)
     keep[1:] = np.any(rows[1:, :3] != rows[:-1, :3], axis=1)
-    return rows[keep]
+    rows = rows[keep]
+    if split in TRAIN_PARTS:
+        rows = rows[np.isin(rows[:, 0], validation_groups(rows)) == (split == "validation")]
+    return rows
+
+
+def validation_groups(rows: np.ndarray) -> np.ndarray:
+    """The file groups of train rows that form the validation part (see VALIDATION_BLOCKS)."""
+    groups, counts = np.unique(rows[:, 0], return_counts=True)  # group numbers follow time in a split
+    rows_before = np.cumsum(counts) - counts
+    block = rows_before * VALIDATION_BLOCKS // max(len(rows), 1)
+    return groups[block % VALIDATION_EVERY == VALIDATION_EVERY - 1]
 
 
 WINDOW_FRAMES = PAST_STEPS + FUTURE_STEPS  # 131
