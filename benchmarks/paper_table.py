@@ -8,11 +8,10 @@ Each predictor in the registry gets a row for its shipped model, and another
 for CHECKPOINTS/{predictor}_{subset}.pt where those exist (one fitted on each
 subset's train split, as in the paper); a predictor with neither is skipped.
 A 12-point predictor (TrajAir10) gets one more row, its points drawn straight
-between them at 1 Hz (`evaluation.LinearAt1Hz`). The per-subset gmr
-checkpoints come from
+between them at 1 Hz (`evaluation.LinearAt1Hz`). Per-subset checkpoints are
+made, with settings chosen on the validation parts (selection.md), by
 
-    utm-predict train --predictor gmr --data DIR --subsets 7days1 \
-        --out benchmarks/checkpoints/gmr_7days1.pt --option components=50
+    utm-predict train --predictor gmr --data DIR --subsets 7days1 --out CHECKPOINTS/gmr_7days1.pt
 
 Writes OUT/paper_table.md (rows predictors, columns 7days1-4, ADE and FDE in
 km, mean ± std over windows, best of 5, with published figures alongside;

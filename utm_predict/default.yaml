@@ -61,10 +61,10 @@ separation_uas:
 # for it. A pair gets the most severe level it meets; the first level decides when an alert
 # is raised. An alert reports the probability of the level it is at, the median first-loss
 # second over the sample pairs that lose separation (time_to_los_s) and the earliest.
-# The first level was chosen on the TrajAir train splits with benchmarks/alert_quality.py
-# (benchmarks/results/alert_quality_train.md, GMR-net at 1 nmi / 500 ft, clear_after_s 30,
-# tracking.drop_after_s 10): the most losses of separation detected within 0.3% of the best
-# of the grid (cut-offs 0.2-0.8, horizons 20-60 s), then the fewest false alerts.
+# The first level and clear_after_s were chosen on the validation part of the TrajAir train
+# splits, replayed through GMR-net trained without those scenes (benchmarks/results/selection.md):
+# the most losses of separation detected at 1 nmi / 500 ft, then the fewest false alerts, then
+# the fewest alerts raised. The train-split replays (alert_quality_train.md) agreed.
 alert_levels:
   - name: caution
     min_probability: 0.4

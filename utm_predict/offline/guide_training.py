@@ -194,11 +194,12 @@ def train_guide(config: GuideConfig, settings: GuideTrainingSettings, train: Win
 
 @dataclass(frozen=True)
 class GMRNetTrainingOptions:
-    """Every `utm-predict train --predictor gmrnet --option KEY=VALUE` setting."""
+    """Every `utm-predict train --predictor gmrnet --option KEY=VALUE` setting; the defaults train
+    the shipped model (benchmarks/results/selection.md says which were chosen on validation)."""
 
-    epochs: int = 40  # guide network (TrajAir10), at most
+    epochs: int = 60  # guide network (TrajAir10), at most
     trajair1_epochs: int = 20  # the 120-point TrajAir1 network; 0 skips it
-    kl_weight: float = 1e-3
+    kl_weight: float = 0.03
     channels: int = 64  # TCN channels of the first two blocks (published: 256)
     latent_dim: int = 128
     hidden: int = 256
@@ -206,10 +207,10 @@ class GMRNetTrainingOptions:
     batch_windows: int = 256
     held_out: float = 0.1  # share of train scenes kept for early stopping and model choice
     max_minutes: float = 25.0  # wall budget of each network
-    components: int = 60
-    basis: int = 24
+    components: int = 150
+    basis: int = 12
     reg_covar: float = 1e-4
-    guide_source: str = "prior"
+    guide_source: str = "posterior_sample"
     guide_draws: int = 1
 
     def guide_config(self, output_steps: int) -> GuideConfig:

@@ -27,16 +27,8 @@ FUTURE_VALUES = FUTURE_STEPS * 3
 
 @dataclass(frozen=True)
 class GMRSettings:
-    """Fit settings; the defaults are those of the shipped model (fitted on all four train splits).
-
-    Measured on the TrajAir test splits (best of 5, stride 10): 12 PCA
-    coefficients do as well as 8 and better than 16, 24, 40 or the plain 360
-    values; reg_covar 1e-4 beats 1e-5 clearly and ties 1e-3; 100 components pooled over the four
-    train splits beat 30 and 60 and match 150, while one subset's train split
-    alone supports about 50. Leaving windows with position jumps out of
-    training (max_speed_mps=150) did not measurably help, so it is off.
-    See benchmarks/results/gmr_fit_study.md.
-    """
+    """Fit settings; the defaults are those of the shipped model, chosen on the validation
+    parts of the TrajAir train splits (benchmarks/results/selection.md)."""
 
     components: int = 100
     reg_covar: float = 1e-4  # km² (or km² per PCA coefficient) added to each covariance diagonal
