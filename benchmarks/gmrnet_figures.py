@@ -54,7 +54,9 @@ def main() -> None:
                            for r in results}
 
     stored = ckpt.load(args.checkpoint, kind="gmrnet")
-    metadata = {"checkpoint": Path(args.checkpoint).name, "training": stored.data, "settings": stored.settings,
+    # The data folder is this machine's; the metadata ships with the package.
+    training = {k: ("the TrajAir data folder" if k == "data_dir" else v) for k, v in stored.data.items()}
+    metadata = {"checkpoint": Path(args.checkpoint).name, "training": training, "settings": stored.settings,
                 "seed": stored.seed,
                 "test_figures": {"windows": "stride 10 from each scene's first frame", "samples": args.samples,
                                  "seed": args.seed, "gmr_checkpoint": Path(args.gmr).name

@@ -30,7 +30,7 @@ class GMRSettings:
     """Fit settings; the defaults are those of the shipped model, chosen on the validation
     parts of the TrajAir train splits (benchmarks/results/selection.md)."""
 
-    components: int = 100
+    components: int = 200
     reg_covar: float = 1e-4  # km² (or km² per PCA coefficient) added to each covariance diagonal
     basis: int | None = 12  # PCA coefficients for the future; None fits all 360 values
     max_iter: int = 100
