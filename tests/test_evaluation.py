@@ -12,6 +12,7 @@ import pytest
 from utm_predict.cli import main
 from utm_predict.offline import evaluation
 from utm_predict.offline.trajair import Windows, load_windows
+from utm_predict.predict.base import straight_between
 from utm_predict.predict.base import PastBatch
 from utm_predict.predict.cv import ConstantVelocityPredictor
 
@@ -135,8 +136,12 @@ def test_evaluate_command_writes_json_and_plot(tmp_path, capsys):
 
 
 def test_unknown_predictor_is_a_usage_error(capsys):
-    assert main(["evaluate", "--data", str(MINI), "--subset", "7days1", "--predictor", "nope"]) == 2
-    assert "nope" in capsys.readouterr().err
+    """The names come from the predictor registry: argparse refuses others with exit status 2."""
+    with pytest.raises(SystemExit) as exit_:
+        main(["evaluate", "--data", str(MINI), "--subset", "7days1", "--predictor", "nope"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "nope" in err and "gmrnet" in err
 
 
 T = np.arange(1, 121)
@@ -171,13 +176,13 @@ def test_linear_at_1hz_reproduces_a_straight_line():
     present, velocity = rng.normal(size=(3, 3)), rng.normal(scale=0.05, size=(3, 2, 3))
     line = present[:, None, None] + T[None, None, :, None] * velocity[:, :, None]  # (3, 2, 120, 3)
     points = line[:, :, evaluation.TEN_SECOND_POINTS]
-    assert np.allclose(evaluation.linear_at_1hz(points, present), line, atol=1e-12)
+    assert np.allclose(straight_between(points, present), line, atol=1e-12)
 
 
 def test_linear_at_1hz_joins_the_present_and_the_points():
     points = np.zeros((1, 1, 12, 3))
     points[0, 0, :, 0] = np.arange(1, 13) ** 2  # x = 1, 4, 9 … at t+10, t+20, t+30 …
-    x = evaluation.linear_at_1hz(points, np.zeros((1, 3)))[0, 0, :, 0]
+    x = straight_between(points, np.zeros((1, 3)))[0, 0, :, 0]
     assert x[4] == pytest.approx(0.5) and x[9] == 1.0 and x[14] == pytest.approx(2.5) and x[19] == 4.0
     assert x[119] == 144.0
 

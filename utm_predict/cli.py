@@ -7,6 +7,7 @@ import logging
 import sys
 
 from utm_predict import config as config_module
+from utm_predict.predict import registry
 
 EXIT_USAGE = 2
 
@@ -67,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subset", required=True)
     p.add_argument("--split", default="test", choices=("train", "test", "fit", "validation"),
                    help="test, train, or a part of train: fit or validation (default test)")
-    p.add_argument("--predictor", action="append", required=True, help="predictor name (repeatable)")
+    p.add_argument("--predictor", action="append", required=True, choices=registry.names(),
+                   help="predictor name (repeatable)")
     p.add_argument("--checkpoint", action="append", default=[],
                    help="checkpoint per --predictor, in order (default: the shipped one)")
     p.add_argument("--samples", type=int, default=5, help="best of N samples (default 5)")
@@ -79,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
 
     p = sub.add_parser("train", help="fit a predictor on TrajAir train splits")
-    p.add_argument("--predictor", required=True, choices=("gmr", "gmrnet"))
+    p.add_argument("--predictor", required=True, choices=registry.trainable_names())
     p.add_argument("--data", required=True, metavar="DIR")
     p.add_argument("--subsets", default="7days1,7days2,7days3,7days4")
     p.add_argument("--split", default="train", choices=("train", "fit"),

@@ -120,7 +120,6 @@ class Config:
     metrics: Metrics
 
 
-PREDICTORS = ("cv", "gmr", "gmrnet")
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
@@ -274,8 +273,10 @@ def _aircraft_id(value: Any, key: str) -> str:
 def from_mapping(m: dict[str, Any]) -> Config:
     ref = m["reference"]
     predictor = _string(m["predictor"], "predictor")
-    if predictor not in PREDICTORS:
-        raise ConfigError(f"config key 'predictor' must be one of {', '.join(PREDICTORS)}, got {predictor!r}")
+    from utm_predict.predict.registry import daemon_names  # the registry's modules import this one
+
+    if predictor not in daemon_names():
+        raise ConfigError(f"config key 'predictor' must be one of {', '.join(daemon_names())}, got {predictor!r}")
     checkpoint = m["checkpoint"]
     if checkpoint is not None:
         checkpoint = _string(checkpoint, "checkpoint")

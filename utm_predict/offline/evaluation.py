@@ -13,7 +13,7 @@ A predictor whose attribute `output_steps` is 12 (TrajAir10) returns
 figures only, and its best sample is chosen on that grid. Predictors without
 the attribute are taken as 1 Hz (120). `LinearAt1Hz` turns such a predictor
 into a 1 Hz one that a user could build from it, its 12 points drawn straight
-between them and from the present (`linear_at_1hz`), scored as its own row
+between them and from the present (`predict.base.straight_between`), scored as its own row
 with every 1 Hz figure.
 
 On the 1 Hz grid, over the first T s (T in HORIZONS_S; T = 120 s is the
@@ -53,7 +53,7 @@ from tqdm.auto import tqdm
 from utm_predict.offline import calibration
 from utm_predict.offline.calibration import Calibration
 from utm_predict.offline.trajair import Windows, load_windows
-from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor
+from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor, straight_between
 
 TEN_SECOND_POINTS = np.arange(9, FUTURE_STEPS, 10)  # indices of t+10 … t+120 s
 HORIZONS_S = (10, 20, 30, 60, 120)
@@ -93,25 +93,11 @@ def horizon_errors(errors: np.ndarray, horizons_s: tuple[int, ...] = HORIZONS_S
             ade.mean(axis=1), fde.mean(axis=1))
 
 
-def linear_at_1hz(points: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """A 12-point prediction on the 1 Hz grid: (A, S, 12, 3) at t+10 … t+120 s and the
-    (A, 3) present → (A, S, 120, 3), straight lines from the present to t+10 and between points."""
-    step = FUTURE_STEPS // len(TEN_SECOND_POINTS)
-    t = np.arange(1, FUTURE_STEPS + 1)
-    left = (t - 1) // step  # knot before t; knot 0 is the present, knot k is t+10k
-    frac = (t - left * step) / step
-    weights = np.zeros((FUTURE_STEPS, len(TEN_SECOND_POINTS) + 1))
-    weights[np.arange(FUTURE_STEPS), left] = 1 - frac
-    weights[np.arange(FUTURE_STEPS), left + 1] = frac
-    knots = np.concatenate([np.broadcast_to(present[:, None, None], (*points.shape[:2], 1, 3)), points], axis=2)
-    return np.einsum("tk,askc->astc", weights, knots)
-
-
 LINEAR_SUFFIX = ", linear at 1 Hz"
 
 
 class LinearAt1Hz:
-    """A 12-point predictor made 1 Hz by `linear_at_1hz`: it reads only the predictor's
+    """A 12-point predictor made 1 Hz by `base.straight_between`: it reads only the predictor's
     10 s points, whatever it puts between them."""
 
     output_steps = FUTURE_STEPS
@@ -125,7 +111,7 @@ class LinearAt1Hz:
 
     def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
         points = self.inner.predict(batch, n_samples, rng)[:, :, TEN_SECOND_POINTS]
-        return linear_at_1hz(points, batch.positions[:, -1])
+        return straight_between(points, batch.positions[:, -1])
 
 
 def rows_of(predictor: Predictor, label: str) -> list[tuple[str, Predictor]]:

@@ -60,3 +60,18 @@ class Predictor(Protocol):
     stochastic: bool  # False: every sample is the same, callers may ask for one
 
     def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray: ...
+
+
+def straight_between(points: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """Points evenly spaced over the horizon, on the 1 Hz grid: (A, S, P, 3) at t+k, t+2k …
+    t+120 s (k = 120 / P) and the (A, 3) present → (A, S, 120, 3), straight lines from the
+    present to the first point and between the points."""
+    step = FUTURE_STEPS // points.shape[2]
+    t = np.arange(1, FUTURE_STEPS + 1)
+    left = (t - 1) // step  # knot before t; knot 0 is the present, knot k is t + k step
+    frac = (t - left * step) / step
+    weights = np.zeros((FUTURE_STEPS, points.shape[2] + 1))
+    weights[np.arange(FUTURE_STEPS), left] = 1 - frac
+    weights[np.arange(FUTURE_STEPS), left + 1] = frac
+    knots = np.concatenate([np.broadcast_to(present[:, None, None], (*points.shape[:2], 1, 3)), points], axis=2)
+    return np.einsum("tk,askc->astc", weights, knots)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from utm_predict.predict import checkpoint as ckpt
-from utm_predict.predict.base import FUTURE_STEPS, PAST_STEPS, PastBatch
+from utm_predict.predict.base import FUTURE_STEPS, PAST_STEPS, PastBatch, straight_between
 from utm_predict.predict.guide import GuideConfig, GuideNet
 from utm_predict.predict.mixture import (EMReport, GaussianMixture, LinearBasis, fit_gaussian_mixture,
                                          mixture_arrays, mixture_from_arrays)
@@ -148,14 +148,7 @@ class TrajAirNetPredictor:
                                      torch.as_tensor(batch.scene), n_samples, z=z).double().numpy()
         if self.output_steps == FUTURE_STEPS:
             return points
-        # linear in time between the present and each predicted point
-        step = self.net.config.step_s
-        present = np.broadcast_to(batch.positions[:, None, None, -1], (*points.shape[:2], 1, 3))
-        knots = np.concatenate([present, points], axis=2)
-        t = np.arange(1, FUTURE_STEPS + 1)
-        left = (t - 1) // step
-        frac = ((t - left * step) / step)[:, None]
-        return knots[:, :, left] * (1 - frac) + knots[:, :, left + 1] * frac
+        return straight_between(points, batch.positions[:, -1])
 
 
 class GMRNetPredictor:

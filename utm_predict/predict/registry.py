@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from utm_predict.predict.base import Predictor
+from utm_predict.predict.base import FUTURE_STEPS, Predictor
 from utm_predict.predict.checkpoint import CheckpointError
 from utm_predict.predict.cv import ConstantVelocityPredictor
 from utm_predict.predict.domain import TRAJAIR_KBTP, ModelDomain
@@ -69,6 +69,8 @@ class PredictorEntry:
     """Everything about one predictor name: how to load it, where it may be trusted, how to train it.
 
     load(checkpoint): a ready predictor; checkpoint None takes the shipped model.
+    output_steps: the future points it really predicts: 120 (1 Hz) or 12 (10 s, drawn
+    straight between them at 1 Hz); only 1 Hz predictors can run the daemon.
     domain: where its model was trained (None: it applies anywhere, as cv does).
     trainer: the offline function that fits it, as "module:function" so the
     daemon never imports training code; None when it cannot be trained.
@@ -76,22 +78,33 @@ class PredictorEntry:
 
     name: str
     load: Callable[[str | Path | None], Predictor]
+    output_steps: int
     domain: ModelDomain | None
     trainer: str | None
 
 
 ENTRIES: dict[str, PredictorEntry] = {e.name: e for e in (
-    PredictorEntry("cv", _load_cv, None, None),
-    PredictorEntry("gmr", _load_gmr, TRAJAIR_KBTP, "utm_predict.offline.training:train_gmr"),
-    PredictorEntry("gmrnet", _load_network("gmrnet"), TRAJAIR_KBTP, "utm_predict.offline.training:train_gmrnet"),
+    PredictorEntry("cv", _load_cv, FUTURE_STEPS, None, None),
+    PredictorEntry("gmr", _load_gmr, FUTURE_STEPS, TRAJAIR_KBTP, "utm_predict.offline.training:train_gmr"),
+    PredictorEntry("gmrnet", _load_network("gmrnet"), FUTURE_STEPS, TRAJAIR_KBTP,
+                   "utm_predict.offline.training:train_gmrnet"),
     # The TrajAirNet baselines live in GMR-net's checkpoint and are trained with it.
-    PredictorEntry("trajair10", _load_network("trajair10"), TRAJAIR_KBTP, None),
-    PredictorEntry("trajair1", _load_network("trajair1"), TRAJAIR_KBTP, None),
+    PredictorEntry("trajair10", _load_network("trajair10"), 12, TRAJAIR_KBTP, None),
+    PredictorEntry("trajair1", _load_network("trajair1"), FUTURE_STEPS, TRAJAIR_KBTP, None),
 )}
 
 
 def names() -> list[str]:
     return list(ENTRIES)
+
+
+def daemon_names() -> list[str]:
+    """The predictors the daemon can run: those that predict every second."""
+    return [n for n, e in ENTRIES.items() if e.output_steps == FUTURE_STEPS]
+
+
+def trainable_names() -> list[str]:
+    return [n for n, e in ENTRIES.items() if e.trainer]
 
 
 def entry(name: str) -> PredictorEntry:
@@ -115,7 +128,6 @@ def trainer_of(name: str) -> Callable:
     """The offline function that trains `name` (imported on demand)."""
     target = entry(name).trainer
     if target is None:
-        trainable = ", ".join(n for n, e in ENTRIES.items() if e.trainer)
-        raise ValueError(f"the {name} predictor is not trained on its own; trainable: {trainable}")
+        raise ValueError(f"the {name} predictor is not trained on its own; trainable: {', '.join(trainable_names())}")
     module, _, function = target.partition(":")
     return getattr(importlib.import_module(module), function)
