@@ -323,7 +323,8 @@ class TrackTable:
         together_now: dict[tuple[str, str], float] = {}  # pair → when the younger of the two began
         if len(candidates) >= 2:
             # Each candidate's state at `now`, extrapolated from its last update.
-            x = np.array([np.r_[t.kf.x[:3] + (now - t.time) * t.kf.x[3:], t.kf.x[3:]] for t in candidates])
+            x = np.array([t.kf.x for t in candidates])
+            x[:, :3] += (now - np.array([t.time for t in candidates]))[:, None] * x[:, 3:]
             near = cKDTree(x[:, :2]).query_pairs(self.identity.fuse_horizontal_m, output_type="ndarray")
             near = near.reshape(-1, 2)
             close = airspace.together(self.identity, x[near[:, 0], :3] - x[near[:, 1], :3],

@@ -254,7 +254,9 @@ def _one_aircraft(cfg: Config, ids: list[str], class_of: dict, source_of: dict, 
     if not cfg.identity.auto_fuse:
         return {}
     candidates = [k for k, a in enumerate(ids) if airspace.may_fuse(class_of[a])]
-    rows = {k: np.flatnonzero(aircraft == k) for k in candidates}
+    # Rows are sorted by (aircraft, second): each aircraft's rows are one run.
+    start, end = np.searchsorted(aircraft, candidates), np.searchsorted(aircraft, candidates, side="right")
+    rows = {k: np.arange(a, b) for k, a, b in zip(candidates, start, end)}
     fused: dict[str, str] = {}
     for n, i in enumerate(candidates):
         for j in candidates[n + 1:]:
