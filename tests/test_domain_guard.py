@@ -91,7 +91,7 @@ def test_a_reference_at_another_airfield_runs_on_constant_velocity(gmrnet, caplo
     with caplog.at_level(logging.WARNING, logger="utm_predict.daemon"):
         daemon = Daemon(heathrow, gmrnet, sinks=[])
     assert daemon.predictor.name == "cv" and daemon.n_samples == 1
-    assert any("trained at KBTP" in r.getMessage() for r in caplog.records)
+    assert any("trained at another site" in r.getMessage() and "51.470000" in r.getMessage() for r in caplog.records)
     at_kbtp = Daemon(CFG, gmrnet, sinks=[])
     assert at_kbtp.predictor.name == "gmrnet" and at_kbtp.n_samples == CFG.samples
 

@@ -31,6 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metrics-port", type=int, metavar="PORT",
                    help="serve Prometheus metrics at http://127.0.0.1:PORT/metrics "
                         "(config: metrics.port, metrics.bind)")
+    p.add_argument("--record", metavar="DIR",
+                   help="also write every message received to hourly .tlog files in DIR (for replay and train --tlogs)")
 
     p = sub.add_parser("replay", help="run the daemon over a recorded .tlog on its message time")
     p.add_argument("tlog", metavar="FILE.tlog")
@@ -80,9 +82,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plot predicted against observed probability of losing separation")
     p.add_argument("--seed", type=int, default=0)
 
-    p = sub.add_parser("train", help="fit a predictor on TrajAir train splits")
+    p = sub.add_parser("train", help="fit a predictor on TrajAir train splits or on recorded traffic")
     p.add_argument("--predictor", required=True, choices=registry.trainable_names())
-    p.add_argument("--data", required=True, metavar="DIR")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--data", metavar="DIR", help="TrajAir folder with 7days1 … 7days4 (KBTP)")
+    source.add_argument("--tlogs", nargs="+", metavar="FILE_OR_DIR",
+                        help="recorded traffic (run --record, or any tlog) at the site of --config's reference")
+    p.add_argument("--config", metavar="FILE", help="with --tlogs: the site's config (reference, tracking, wind)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --tlogs: override one dotted config key (repeatable)")
+    p.add_argument("--init-from", metavar="CHECKPOINT",
+                   help="gmrnet: start the networks from another GMR-net model (fine-tuning on little traffic)")
     p.add_argument("--subsets", default="7days1,7days2,7days3,7days4")
     p.add_argument("--split", default="train", choices=("train", "fit"),
                    help="train (all of it) or fit (train less its validation part, to choose settings on)")
@@ -91,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--option", dest="options", action="append", default=[], metavar="KEY=VALUE",
                    help="a fit setting, e.g. --option components=30 (repeatable)")
+
+    p = sub.add_parser("model-info", help="where a model was trained, where it may be trusted, and on what")
+    p.add_argument("--checkpoint", metavar="PATH", help="a checkpoint file (default: the shipped models)")
     return parser
 
 
@@ -111,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     except config_module.ConfigError as exc:
         print(f"utm-predict: config error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError) as exc:  # CheckpointError is a ValueError
         print(f"utm-predict: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
@@ -122,7 +135,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         from utm_predict import daemon
 
         if args.command == "run":
-            return daemon.run_live(cfg)
+            return daemon.run_live(cfg, record=args.record)
         return daemon.run_replay(cfg, args.tlog, realtime=args.realtime)
     if args.command == "score-alerts":
         from utm_predict.offline import alert_quality
@@ -158,8 +171,22 @@ def _dispatch(args: argparse.Namespace) -> int:
         from utm_predict.offline import training
 
         options = dict(config_module.parse_assignment(o) for o in args.options)
-        training.train(args.predictor, args.data, args.subsets.split(","), args.out, split=args.split,
-                       stride=args.stride, seed=args.seed, options=options)
+        if args.tlogs:
+            cfg = config_module.load(args.config, args.overrides)
+            training.train_on_tlogs(args.predictor, args.tlogs, cfg, args.out, stride=args.stride, seed=args.seed,
+                                    options=options, init_from=args.init_from)
+        else:
+            if args.config or args.overrides:
+                raise ValueError("--config and --set go with --tlogs: TrajAir's site is KBTP")
+            training.train(args.predictor, args.data, args.subsets.split(","), args.out, split=args.split,
+                           stride=args.stride, seed=args.seed, options=options, init_from=args.init_from)
+        return 0
+    if args.command == "model-info":
+        from utm_predict.predict import checkpoint
+
+        paths = [args.checkpoint] if args.checkpoint else [registry.shipped_checkpoint(f) for f in registry.SHIPPED]
+        for i, path in enumerate(paths):
+            print(("\n" if i else "") + f"{path}\n{checkpoint.load(path).describe()}")
         return 0
     raise AssertionError(args.command)
 

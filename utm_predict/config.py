@@ -26,6 +26,7 @@ class Reference:
     lat: float
     lon: float
     elevation_m: float
+    runway_heading_deg: float  # true bearing of the runway from the threshold at (lat, lon)
     geoid_height_m: float  # WGS84 ellipsoid height of mean sea level at the reference
 
 
@@ -307,6 +308,7 @@ def from_mapping(m: dict[str, Any]) -> Config:
             _number(ref["lat"], "reference.lat", -90.0, 90.0),
             _number(ref["lon"], "reference.lon", -180.0, 180.0),
             _number(ref["elevation_m"], "reference.elevation_m", -500.0, 9000.0),
+            _number(ref["runway_heading_deg"], "reference.runway_heading_deg", 0.0, 360.0),
             _number(ref["geoid_height_m"], "reference.geoid_height_m", -120.0, 100.0),
         ),
         connect=_connections(m["connect"]),

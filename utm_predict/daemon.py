@@ -26,13 +26,14 @@ from utm_predict.config import Config
 from utm_predict.conflict import Conflict, ConflictDetector
 from utm_predict.mavlink import collision
 from utm_predict.mavlink.decode import Decoder
+from utm_predict.mavlink.record import TlogRecorder
 from utm_predict.mavlink.source import MultiLinkSource, open_source
 from utm_predict.mavlink.tlog import MAX_BACKSTEP_S
 from utm_predict.metrics import MetricsServer
 from utm_predict.predict.base import PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
 from utm_predict.predict.domain import GuardedPredictor
-from utm_predict.predict.registry import domain_of, load_predictor
+from utm_predict.predict.registry import card_of, load_predictor
 from utm_predict.rejects import Rejects
 from utm_predict.tracking import TrackTable
 
@@ -40,9 +41,9 @@ log = logging.getLogger("utm_predict.daemon")
 
 STATUS_INTERVAL_S = 10.0
 WIND_MESSAGES = ("WIND", "WIND_COV")
-# A reference point farther than this from the model frame's origin is another
-# airfield: a model trained at KBTP says nothing about its traffic.
-MODEL_AIRFIELD_RADIUS_KM = 10.0
+# A reference point farther than this from the site a model was trained at is another
+# airfield: the model says nothing about its traffic.
+MODEL_SITE_TOLERANCE_M = 5000.0
 # A forward jump in message time longer than this skips the missed cycles
 # instead of running each one on stale tracks.
 MAX_CATCH_UP_CYCLES = 5
@@ -117,9 +118,12 @@ class Daemon:
     def __init__(self, cfg: Config, predictor: Predictor, sinks: list) -> None:
         self.cfg = cfg
         self.rejects = Rejects()
-        self.frame = geo.LocalFrame(cfg.reference.lat, cfg.reference.lon, cfg.reference.elevation_m)
-        self.frame_map = geo.FrameMap.between(self.frame, geo.KBTP_RUNWAY_FRAME)
-        self.predictor = GuardedPredictor(*self._usable(predictor))
+        self.site = geo.Site.from_reference(cfg.reference)
+        self.frame = self.site.local_frame()
+        model, card = self._usable(predictor)
+        # A model sees the traffic in the frame it was trained in; cv in the configured site's.
+        self.frame_map = geo.FrameMap.between(self.frame, (card.site if card else self.site).runway_frame())
+        self.predictor = GuardedPredictor(model, card.domain if card else None)
         self.decoder = Decoder.from_config(cfg, self.rejects)
         self.rules = AirspaceRules.from_config(cfg)
         self.tracks = TrackTable(cfg.tracking, cfg.identity, self.rules, self.rejects)
@@ -138,17 +142,18 @@ class Daemon:
         self.recordings = 1  # a replay's message time jumping back starts another
 
     def _usable(self, predictor: Predictor):
-        """The predictor and its trusted domain, or constant velocity where the model cannot apply."""
-        domain = domain_of(predictor.name)
-        if domain is None:
+        """The predictor and its card, or constant velocity where the model was trained at another site."""
+        card = card_of(predictor)
+        if card is None:
             return predictor, None
-        off_km = float(np.hypot(*self.frame_map.to_model(np.zeros(3))[:2]))
-        if off_km > MODEL_AIRFIELD_RADIUS_KM:
-            log.warning("the %s model was trained at KBTP and the reference point is %.0f km from it: "
-                        "predicting every aircraft with constant velocity until a model trained here is "
-                        "configured", predictor.name, off_km)
+        off_m = card.site.distance_m(self.site)
+        if off_m > MODEL_SITE_TOLERANCE_M:
+            log.warning("the %s model was trained at another site (%s) than the configured reference (%s), "
+                        "%.0f km away: predicting every aircraft with constant velocity until a model trained "
+                        "here is configured", predictor.name, card.site.describe(), self.site.describe(),
+                        off_m / 1000.0)
             return ConstantVelocityPredictor(), None
-        return predictor, domain
+        return predictor, card
 
     def handle(self, time: float, msg, link: int | None = 0) -> None:
         """One message (or None, a heartbeat of the live clock, with link None) at message time
@@ -321,7 +326,9 @@ def run_replay(cfg: Config, tlog_path: str, realtime: bool = False) -> int:
     return 0
 
 
-def run_live(cfg: Config) -> int:
+def run_live(cfg: Config, record: str | Path | None = None) -> int:
+    """Monitor the configured links; `record`: a folder to write every message received to (hourly tlogs)."""
+    recorder = TlogRecorder(record) if record is not None else None
     daemon = build(cfg)
     stop = _StopFlag()
     stop.install()
@@ -339,6 +346,8 @@ def run_live(cfg: Config) -> int:
         for time, msg, link in source:
             if stop.event.is_set():
                 break
+            if recorder is not None and msg is not None:
+                recorder.write(time, msg)
             with lock:
                 daemon.handle(time, msg, link)
             elapsed = wallclock.monotonic() - last_status
@@ -351,5 +360,7 @@ def run_live(cfg: Config) -> int:
             metrics.close()
         source.close()
         daemon.finish()
+        if recorder is not None:
+            recorder.close()
     log.info("stopped\n%s", daemon.summary())
     return 0

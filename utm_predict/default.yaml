@@ -1,12 +1,16 @@
 # utm_predict configuration. Every key is listed with its default.
 # Override any key on the command line: --set separation.horizontal_m=300
 
-# Local ENU frame of the daemon: the airfield reference point.
-# Default: KBTP (Butler County, PA) runway 08 threshold, the shipped model's airfield.
+# The site: a runway threshold and that runway's true heading. The daemon's ENU frame starts
+# at the threshold, and the model frame is the runway frame there (km, x along the runway).
+# A trained model records the site it was trained at and is used only within 5 km of it
+# (`utm-predict model-info` shows it); elsewhere every aircraft is predicted by cv.
+# Default: KBTP (Butler County, PA) runway 08, where the shipped models were trained.
 reference:
   lat: 40.774548          # degrees north
   lon: -79.959237         # degrees east
-  elevation_m: 380.4      # field elevation above mean sea level (1,248 ft)
+  elevation_m: 380.4      # threshold elevation above mean sea level (1,248 ft)
+  runway_heading_deg: 71.9001   # true bearing along the runway from this threshold (KBTP 08 toward 26)
   # Height of mean sea level above the WGS84 ellipsoid here (the geoid undulation, EGM96), m.
   # Remote ID's geodetic altitude is ellipsoid height: MSL = geodetic - geoid_height_m.
   # About -34 m at KBTP; look yours up for your site (e.g. NGA's EGM96 calculator).

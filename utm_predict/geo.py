@@ -1,12 +1,17 @@
-"""Frames: WGS84 ⇄ local ENU (metres, daemon frame) ⇄ model runway frame (km).
+"""Sites and frames: WGS84 ⇄ local ENU (metres, daemon frame) ⇄ model runway frame (km).
 
-The daemon frame is East-North-Up at the configured reference point. Its "up"
-is altitude above the reference elevation (flat-earth vertical): altitude
-never depends on horizontal offset, which is how ADS-B and pilots treat it.
+A `Site` is a runway threshold (lat, lon, elevation) and the runway's true
+heading: the config's `reference`, and the place a model was trained, which
+its checkpoint records.
 
-The model frame is the TrajAir runway frame: km, origin at the KBTP runway 08
-threshold, x along the runway (true bearing ~71.90°), y 90° counter-clockwise
-from x, z the pressure altitude above mean sea level in km.
+The daemon frame is East-North-Up at the site's threshold. Its "up" is
+altitude above the site elevation (flat-earth vertical): altitude never
+depends on horizontal offset, which is how ADS-B and pilots treat it.
+
+The model frame is a runway frame at the site: km, origin at the threshold, x
+along the runway heading, y 90° counter-clockwise from x, z the pressure
+altitude above mean sea level in km. At KBTP runway 08 (true heading 71.90°)
+it is the TrajAir frame of the shipped models.
 """
 
 from __future__ import annotations
@@ -80,6 +85,48 @@ class RunwayFrame:
 
 
 KBTP_RUNWAY_FRAME = RunwayFrame.from_thresholds(KBTP_RWY08, KBTP_RWY26)
+
+
+@dataclass(frozen=True)
+class Site:
+    """A runway threshold and the runway's true heading: where a frame, or a model, sits."""
+
+    lat: float
+    lon: float
+    elevation_m: float  # threshold altitude above mean sea level
+    runway_heading_deg: float  # true bearing from this threshold along the runway
+
+    @classmethod
+    def from_reference(cls, reference) -> "Site":
+        """The site of a config's `reference` section."""
+        return cls(reference.lat, reference.lon, reference.elevation_m, reference.runway_heading_deg)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "Site":
+        return cls(*(float(values[k]) for k in ("lat", "lon", "elevation_m", "runway_heading_deg")))
+
+    def to_dict(self) -> dict:
+        return {"lat": self.lat, "lon": self.lon, "elevation_m": self.elevation_m,
+                "runway_heading_deg": self.runway_heading_deg}
+
+    def local_frame(self) -> LocalFrame:
+        return LocalFrame(self.lat, self.lon, self.elevation_m)
+
+    def runway_frame(self) -> RunwayFrame:
+        return RunwayFrame(self.lat, self.lon, self.runway_heading_deg)
+
+    def distance_m(self, other: "Site") -> float:
+        """Horizontal distance between the two thresholds."""
+        east, north, _ = pymap3d.geodetic2enu(other.lat, other.lon, 0.0, self.lat, self.lon, 0.0)
+        return float(np.hypot(east, north))
+
+    def describe(self) -> str:
+        return (f"{self.lat:.6f}, {self.lon:.6f}, elevation {self.elevation_m:.1f} m, "
+                f"runway heading {self.runway_heading_deg:.2f}° true")
+
+
+# The shipped models' site: the TrajAir frame (KBTP runway 08, field elevation 1,248 ft).
+KBTP_SITE = Site(KBTP_RWY08[0], KBTP_RWY08[1], KBTP_FIELD_ELEVATION_M, KBTP_RUNWAY_FRAME.bearing_deg)
 
 
 @dataclass(frozen=True)

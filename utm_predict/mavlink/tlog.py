@@ -8,6 +8,7 @@ the format written by MAVProxy, QGroundControl and Mission Planner.
 from __future__ import annotations
 
 import math
+import errno
 import mmap
 import os
 import re
@@ -29,14 +30,19 @@ _MAGIC = re.compile(rb"[\xfd\xfe]")
 class TlogWriter:
     """Writes (time, packet) records to a new tlog; usable as a context manager."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, buffered: bool = True) -> None:
+        """`buffered` False: each record goes to the file as it is written, or raises OSError."""
         self.path = Path(path)
-        self._file = open(self.path, "wb")
+        self._file = open(self.path, "wb", buffering=-1 if buffered else 0)
+        self._buffered = buffered
 
     def write(self, packet, time: float) -> None:
         """`packet`: raw MAVLink bytes, or a message parsed from a link or a tlog; `time`: Unix s."""
         raw = packet if isinstance(packet, (bytes, bytearray, memoryview)) else packet.get_msgbuf()
-        self._file.write(struct.pack(">Q", round(time * 1e6)) + bytes(raw))
+        record = struct.pack(">Q", round(time * 1e6)) + bytes(raw)
+        written = self._file.write(record)
+        if not self._buffered and written != len(record):
+            raise OSError(errno.ENOSPC, f"only {written} of {len(record)} bytes written")
 
     def flush(self) -> None:
         self._file.flush()
@@ -163,6 +169,13 @@ def _pack(msg: mavlink.MAVLink_message, system_id: int, component_id: int, seq: 
         raise ValueError(f"{msg.get_type()}: a value does not fit its MAVLink field ({exc})") from None
 
 
+def repack(msg: mavlink.MAVLink_message) -> bytes:
+    """A parsed message, its fields since changed, packed again with its own header and MAVLink version."""
+    header = msg.get_header()
+    mavlink1 = msg.get_msgbuf()[0] == mavlink.PROTOCOL_MARKER_V1
+    return _pack(msg, header.srcSystem, header.srcComponent, header.seq, mavlink1)
+
+
 def _scaled(value: float, scale: float, name: str) -> int:
     if not math.isfinite(value):
         raise ValueError(f"{name} must be finite, got {value!r}")
@@ -214,6 +227,13 @@ def encode_adsb_vehicle(icao: int, lat_deg: float, lon_deg: float, alt_msl_m: fl
         squawk=squawk or 0,
     )
     return _pack(msg, system_id, component_id, seq, mavlink1)
+
+
+def encode_wind(from_deg: float, speed_ms: float, *, climb_ms: float = 0.0, system_id: int = 1,
+                component_id: int = 1, seq: int = 0) -> bytes:
+    """One ArduPilot WIND packet: the wind blowing from `from_deg` (true) at `speed_ms`."""
+    msg = mavlink.MAVLink_wind_message(direction=from_deg % 360.0, speed=speed_ms, speed_z=climb_ms)
+    return _pack(msg, system_id, component_id, seq, False)
 
 
 def encode_global_position_int(system_id: int, lat_deg: float, lon_deg: float, alt_msl_m: float,

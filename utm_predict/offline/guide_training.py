@@ -17,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from utm_predict.offline.trajair import Windows
+from utm_predict.predict.domain import TRAJAIR_KBTP_CARD, ModelCard
 from utm_predict.predict.guide import GuideConfig, GuideNet
 
 log = logging.getLogger(__name__)
@@ -72,8 +73,20 @@ def split_by_scene(windows: Windows, held_out: float, seed: int, bin_s: int = 12
     whole; and the split does not depend on the window stride.
     """
     bins = -(-SECONDS_PER_DAY // bin_s)  # frames count seconds from the start of a day
-    chosen = np.random.default_rng(seed).choice(bins, size=max(1, round(held_out * bins)), replace=False)
-    is_held = np.isin(windows.start_frame // bin_s, chosen)
+    rng = np.random.default_rng(seed)
+    chosen = rng.choice(bins, size=max(1, round(held_out * bins)), replace=False)
+    window_bin = windows.start_frame // bin_s
+    is_held = np.isin(window_bin, chosen)
+    if len(windows) > 1 and (is_held.all() or not is_held.any()):
+        # A few hours of recorded traffic can miss every chosen bin: choose among the bins it has,
+        # or, all in one bin, hold out every tenth scene.
+        occupied = np.unique(window_bin)
+        if len(occupied) > 1:
+            picked = rng.choice(occupied, size=min(len(occupied) - 1, max(1, round(held_out * len(occupied)))),
+                                replace=False)
+            is_held = np.isin(window_bin, picked)
+        else:
+            is_held = np.unique(windows.scene, return_inverse=True)[1] % 10 == 9
     return np.flatnonzero(~is_held), np.flatnonzero(is_held)
 
 
@@ -115,16 +128,20 @@ class TrainingState:
 
 
 def train_guide(config: GuideConfig, settings: GuideTrainingSettings, train: WindowTensors,
-                held_out: WindowTensors, seed: int, state_path: str | Path, label: str = "guide") -> tuple[GuideNet, dict]:
+                held_out: WindowTensors, seed: int, state_path: str | Path, label: str = "guide",
+                initial: dict | None = None, initial_name: str | None = None) -> tuple[GuideNet, dict]:
     """Fit a guide network; resumes from `state_path` if it holds an unfinished run of the same setup.
 
+    `initial`: a state dict of the same config to start from (fine-tuning), named `initial_name`.
     Returns the best network (by held-out best-of-5 ADE) and the run summary.
     """
     state_path = Path(state_path)
     setup = {"config": config.to_dict(), "settings": settings.to_dict(), "seed": seed,
-             "n_train": len(train), "n_held_out": len(held_out)}
+             "n_train": len(train), "n_held_out": len(held_out), "initial": initial_name}
     torch.manual_seed(seed)
     net = GuideNet(config)
+    if initial is not None:
+        net.load_state_dict(initial)
     optimiser = torch.optim.Adam(net.parameters(), lr=settings.learning_rate)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=0.5, patience=settings.lr_patience)
     state = TrainingState()
@@ -228,11 +245,14 @@ class GMRNetTrainingOptions:
                               guide_source=self.guide_source, guide_draws=self.guide_draws)
 
 
-def train_gmrnet(windows: Windows, out: str | Path, options: GMRNetTrainingOptions, seed: int, data: dict) -> Path:
+def train_gmrnet(windows: Windows, out: str | Path, options: GMRNetTrainingOptions, seed: int, data: dict,
+                 card: ModelCard = TRAJAIR_KBTP_CARD, init_from: str | Path | None = None) -> Path:
     """Guide network, TrajAir1 network, then the mixture; one checkpoint at `out`.
 
     Network state is saved after every epoch beside `out` (`<out>.guide-state.pt`,
     `<out>.trajair1-state.pt`): running the same command again resumes there.
+    `init_from`: a GMR-net checkpoint whose networks both start from (their size
+    is taken from it, not from `options`).
     """
     from utm_predict.offline.evaluation import evaluate
     from utm_predict.predict import checkpoint as ckpt
@@ -243,19 +263,28 @@ def train_gmrnet(windows: Windows, out: str | Path, options: GMRNetTrainingOptio
     train_index, held_index = split_by_scene(windows, options.held_out, seed)
     train_windows, held_windows = windows.subset(train_index), windows.subset(held_index)
     log.info("gmrnet: %d training and %d held-out windows", len(train_windows), len(held_windows))
+    if min(len(train_windows), len(held_windows)) == 0:
+        raise ValueError(f"{len(windows)} windows are too few to hold some out by time of day for early stopping: "
+                         f"train on more traffic")
     train_tensors, held_tensors = WindowTensors.of(train_windows), WindowTensors.of(held_windows)
+    start = _initial_networks(init_from) if init_from is not None else {}
+    init_name = Path(init_from).name if init_from is not None else None
 
-    guide, guide_summary = train_guide(options.guide_config(12), options.network_settings(options.epochs),
-                                       train_tensors, held_tensors, seed, f"{out}.guide-state.pt", "trajair10")
+    guide_config, guide_initial = start.get("guide", (options.guide_config(12), None))
+    guide, guide_summary = train_guide(guide_config, options.network_settings(options.epochs),
+                                       train_tensors, held_tensors, seed, f"{out}.guide-state.pt", "trajair10",
+                                       guide_initial, init_name)
     trajair1, trajair1_summary = None, None
     if options.trajair1_epochs > 0:
-        trajair1, trajair1_summary = train_guide(options.guide_config(120),
+        trajair1_config, trajair1_initial = start.get("trajair1", (options.guide_config(120), None))
+        trajair1, trajair1_summary = train_guide(trajair1_config,
                                                  options.network_settings(options.trajair1_epochs), train_tensors,
-                                                 held_tensors, seed, f"{out}.trajair1-state.pt", "trajair1")
+                                                 held_tensors, seed, f"{out}.trajair1-state.pt", "trajair1",
+                                                 trajair1_initial, init_name)
 
     mixture_settings = options.mixture_settings()
     log.info("gmrnet: fitting the mixture %s", mixture_settings)
-    predictor, report = GMRNetPredictor.fit(guide, train_windows, mixture_settings, seed=seed)
+    predictor, report = GMRNetPredictor.fit(guide, train_windows, mixture_settings, seed=seed, card=card)
     log.info("EM %s after %d iterations in %.1f s, mean log-likelihood %.3f",
              "converged" if report.converged else "stopped", report.iterations, report.seconds,
              report.mean_log_likelihood)
@@ -278,10 +307,22 @@ def train_gmrnet(windows: Windows, out: str | Path, options: GMRNetTrainingOptio
                                                                "seconds": report.seconds},
                "trajair10_training": _brief(guide_summary), "trajair1_training": _brief(trajair1_summary),
                "total_minutes": (time.perf_counter() - started) / 60}
-    predictor.data = dict(data, **summary)
+    predictor.data = dict(data, **summary, **({"init_from": init_name} if init_name else {}))
     ckpt.save(out, predictor.to_checkpoint(trajair1=trajair1))
     log.info("wrote %s (%.1f MB) after %.1f min", out, out.stat().st_size / 1e6, summary["total_minutes"])
     return out
+
+
+def _initial_networks(path: str | Path) -> dict[str, tuple[GuideConfig, dict]]:
+    """The networks of a GMR-net checkpoint, by name ("guide", "trajair1"), to start training from."""
+    from utm_predict.predict import checkpoint as ckpt
+
+    stored = ckpt.load(path, kind="gmrnet")
+    networks = {"guide": (GuideConfig.from_dict(stored.settings["guide_config"]), stored.state["guide"])}
+    if "trajair1" in stored.state:
+        networks["trajair1"] = (GuideConfig.from_dict(stored.settings["trajair1_config"]), stored.state["trajair1"])
+    log.info("starting from the networks of %s (%s)", path, ", ".join(networks))
+    return networks
 
 
 def _brief(summary: dict | None) -> dict | None:

@@ -1,10 +1,11 @@
-"""Fit predictors on TrajAir train splits and write their checkpoints.
+"""Fit predictors on TrajAir train splits or recorded traffic and write their checkpoints.
 
-`train(name, ...)` calls the trainer named in the predictor's registry entry
-(`predict.registry`); each trainer takes (data_dir, subsets, split, out,
-stride, seed, options) and returns the checkpoint path. `split` is "train",
-or "fit" (train less its validation part) for a model that settings are
-chosen with on the validation part.
+`train(name, ...)` (TrajAir text files) and `train_on_tlogs(name, ...)`
+(recorded traffic) build the windows and call the trainer named in the
+predictor's registry entry (`predict.registry`); each trainer takes (windows,
+data description, model card, out, seed, options, init_from) and returns the
+checkpoint path. `split` is "train", or "fit" (train less its validation
+part) for a model that settings are chosen with on the validation part.
 """
 
 from __future__ import annotations
@@ -14,26 +15,67 @@ import logging
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from utm_predict import geo
+from utm_predict.config import Config
+from utm_predict.offline import recorded
 from utm_predict.offline.trajair import SUBSETS, Windows, concatenate, load_windows
 from utm_predict.predict import registry
+from utm_predict.predict.domain import TRAJAIR_KBTP, TRAJAIR_KBTP_CARD, ModelCard, ModelDomain
 
 log = logging.getLogger(__name__)
 
+DEFAULT_STRIDE = 10  # the benchmark's window stride
+# A model learns the traffic the shipped ones were trained on: manned aircraft (UAVs, rotorcraft
+# and the like are predicted by cv, `predict.domain`).
+MODEL_CLASSES = TRAJAIR_KBTP.classes
+MIN_WINDOWS = 200
+
 def train(predictor: str, data_dir: str, subsets: list[str], out: str, stride: int | None = None, seed: int = 0,
-          options: dict[str, Any] | None = None, split: str = "train") -> Path:
-    """Fit `predictor` on the train splits (or their fit parts) of `subsets`, pooled, and save a
-    checkpoint at `out`."""
+          options: dict[str, Any] | None = None, split: str = "train", init_from: str | None = None) -> Path:
+    """Fit `predictor` on the TrajAir train splits (or their fit parts) of `subsets`, pooled, and
+    save a checkpoint at `out`. TrajAir's frame is KBTP runway 08: the model's card says so."""
     if split not in ("train", "fit"):
         raise ValueError(f"a predictor is trained on train or fit, not {split!r}")
     trainer = registry.trainer_of(predictor)
     unknown = [s for s in subsets if s not in SUBSETS]
     if unknown or not subsets:
         raise ValueError(f"unknown TrajAir subset(s) {unknown or subsets}; expected some of {', '.join(SUBSETS)}")
+    _show_progress()
+    stride = stride or DEFAULT_STRIDE
+    windows = train_windows(data_dir, subsets, stride, split)
+    data = {"source": "TrajAir", "subsets": list(subsets), "split": split, "stride": stride}
+    return trainer(windows, data, TRAJAIR_KBTP_CARD, out, seed, dict(options or {}), init_from)
+
+
+def train_on_tlogs(predictor: str, tlogs: list[str], cfg: Config, out: str, stride: int | None = None, seed: int = 0,
+                   options: dict[str, Any] | None = None, init_from: str | None = None) -> Path:
+    """Fit `predictor` on recorded traffic (`recorded.load_tlog_windows`) at the site of `cfg`'s
+    reference; the checkpoint's card records that site and the domain the traffic covered."""
+    trainer = registry.trainer_of(predictor)
+    _show_progress()
+    stride = stride or DEFAULT_STRIDE
+    paths = recorded.tlog_paths(tlogs)
+    windows, traffic = recorded.load_tlog_windows(paths, cfg, MODEL_CLASSES, stride)
+    if len(windows) < MIN_WINDOWS:
+        raise ValueError(f"the recordings hold {len(windows)} prediction windows ({traffic.hours:.1f} h of traffic, "
+                         f"{traffic.aircraft} aircraft of the classes {', '.join(sorted(c.value for c in MODEL_CLASSES))}); "
+                         f"at least {MIN_WINDOWS} are needed: record more traffic")
+    card = ModelCard(geo.Site.from_reference(cfg.reference),
+                     ModelDomain.covering(np.concatenate([windows.past, windows.future], axis=1), MODEL_CLASSES))
+    data = {"source": "tlogs", "tlogs": [p.name for p in paths], "hours": round(traffic.hours, 2),
+            "aircraft": traffic.aircraft, "messages": traffic.messages, "stride": stride}
+    log.info("%d windows from %.1f h of recorded traffic; model domain %s", len(windows), traffic.hours,
+             card.domain.describe())
+    return trainer(windows, data, card, out, seed, dict(options or {}), init_from)
+
+
+def _show_progress() -> None:
     # Training is a command of its own: show its progress records unless logging was set quieter on purpose.
     package_log = logging.getLogger("utm_predict")
     if package_log.getEffectiveLevel() > logging.INFO:
         package_log.setLevel(logging.INFO)
-    return trainer(data_dir, list(subsets), split, out, stride, seed, dict(options or {}))
 
 
 def train_windows(data_dir: str, subsets: list[str], stride: int, split: str = "train") -> Windows:
@@ -64,16 +106,15 @@ def settings_from_options(settings_type: type, options: dict[str, Any]):
     return settings_type(**values)
 
 
-def train_gmr(data_dir: str, subsets: list[str], split: str, out: str, stride: int | None, seed: int,
-              options: dict[str, Any]) -> Path:
+def train_gmr(windows: Windows, data: dict[str, Any], card: ModelCard, out: str, seed: int,
+              options: dict[str, Any], init_from: str | None) -> Path:
     from utm_predict.predict.gmr import GMRPredictor, GMRSettings
 
+    if init_from is not None:
+        raise ValueError("--init-from starts a guide network from another model: it is for gmrnet, not gmr")
     settings = settings_from_options(GMRSettings, options)
-    stride = stride or 10
-    windows = train_windows(data_dir, subsets, stride, split)
-    data = {"subsets": subsets, "split": split, "stride": stride, "data_dir": str(data_dir)}
     log.info("fitting gmr: %s", settings)
-    predictor, report = GMRPredictor.fit(windows, settings, seed=seed, data=data)
+    predictor, report = GMRPredictor.fit(windows, settings, seed=seed, data=data, card=card)
     log.info("EM %s after %d iterations in %.1f s, mean log-likelihood %.3f",
              "converged" if report.converged else "stopped", report.iterations, report.seconds,
              report.mean_log_likelihood)
@@ -83,13 +124,10 @@ def train_gmr(data_dir: str, subsets: list[str], split: str, out: str, stride: i
     return path
 
 
-def train_gmrnet(data_dir: str, subsets: list[str], split: str, out: str, stride: int | None, seed: int,
-                 options: dict[str, Any]) -> Path:
+def train_gmrnet(windows: Windows, data: dict[str, Any], card: ModelCard, out: str, seed: int,
+                 options: dict[str, Any], init_from: str | None) -> Path:
     """Guide network (also TrajAir10), TrajAir1 network, then the GMR-net mixture, in one checkpoint."""
     from utm_predict.offline import guide_training
 
     settings = settings_from_options(guide_training.GMRNetTrainingOptions, options)
-    stride = stride or 10
-    windows = train_windows(data_dir, subsets, stride, split)
-    data = {"subsets": subsets, "split": split, "stride": stride, "data_dir": str(data_dir)}
-    return guide_training.train_gmrnet(windows, out, settings, seed, data)
+    return guide_training.train_gmrnet(windows, out, settings, seed, data, card, init_from)

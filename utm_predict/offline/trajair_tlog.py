@@ -1,7 +1,9 @@
 """TrajAir scenes → a tlog of ADSB_VEHICLE reports, as a ground receiver at KBTP would log them.
 
 Each row (one aircraft, one second) becomes one ADSB_VEHICLE from system 1,
-component 1. Positions go from the km runway frame to WGS84 through
+component 1. The wind columns become an ArduPilot WIND message at the start
+of each group and wherever the wind changes (by more than WIND_STEP_MS), so a
+replay, and a model trained on the tlog, sees the wind the data carries. Positions go from the km runway frame to WGS84 through
 `geo.KBTP_RUNWAY_FRAME`; z, the pressure altitude MSL, becomes a barometric
 (QNH) altitude. Course, ground speed and climb rate come from central
 differences of the 1 Hz positions of the same aircraft, one-sided at the ends
@@ -17,6 +19,7 @@ overlap in time: time = start_time + 86400 · day + frame.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -24,12 +27,14 @@ import numpy as np
 from utm_predict import geo
 from utm_predict.offline import trajair
 from utm_predict.mavlink.fields import MAX_SPEED_MS
-from utm_predict.mavlink.tlog import TlogWriter, encode_adsb_vehicle
+from utm_predict.mavlink.tlog import TlogWriter, encode_adsb_vehicle, encode_wind
 
 SECONDS_PER_DAY = 86400.0
+WIND_STEP_MS = 0.05
 # ADSB_VEHICLE ver_velocity is an int16 in cm/s.
 MAX_CLIMB_MS = 327.67
-GROUP, FRAME, AIRCRAFT, X, Y, Z = (trajair.ROW_FIELDS.index(f) for f in ("group", "frame", "aircraft", "x", "y", "z"))
+GROUP, FRAME, AIRCRAFT, X, Y, Z, WIND_X, WIND_Y = (trajair.ROW_FIELDS.index(f) for f in (
+    "group", "frame", "aircraft", "x", "y", "z", "wind_x", "wind_y"))
 
 
 def convert(data_dir: str | Path, subset: str, split: str, out_path: str | Path,
@@ -58,8 +63,15 @@ def convert(data_dir: str | Path, subset: str, split: str, out_path: str | Path,
     has_velocity = np.isfinite(velocity[:, 0])
     speed = np.hypot(velocity[:, 0], velocity[:, 1])
     course = np.degrees(np.arctan2(velocity[:, 0], velocity[:, 1])) % 360.0
+    wind_from, wind_speed = _wind_from(rows[:, [WIND_X, WIND_Y]])
+    last_wind: tuple[float, float, float] | None = None  # (group, x, y) of the last WIND written
     with TlogWriter(out_path) as out:
         for seq, i in enumerate(order):
+            wind = (rows[i, GROUP], rows[i, WIND_X], rows[i, WIND_Y])
+            if (last_wind is None or wind[0] != last_wind[0]
+                    or math.hypot(wind[1] - last_wind[1], wind[2] - last_wind[2]) > WIND_STEP_MS):
+                out.write(encode_wind(float(wind_from[i]), float(wind_speed[i]), seq=seq), float(times[i]))
+                last_wind = wind
             moving = bool(has_velocity[i])
             out.write(encode_adsb_vehicle(
                 int(rows[i, AIRCRAFT]), float(lat[i]), float(lon[i]),
@@ -78,6 +90,14 @@ def convert(data_dir: str | Path, subset: str, split: str, out_path: str | Path,
             f"{subset}/{split} groups {group_names} frames {int(chosen[:, FRAME].min())}-"
             f"{int(chosen[:, FRAME].max())}, times {times[order[0]]:.0f}-{times[order[-1]]:.0f}; "
             f"{int((~has_altitude[order]).sum())} without altitude, {int((~has_velocity[order]).sum())} without velocity")
+
+
+def _wind_from(wind_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, 2) wind velocity along the runway axes, m/s → the direction it blows from (deg true) and speed."""
+    b = np.radians(geo.KBTP_RUNWAY_FRAME.bearing_deg)
+    east = wind_xy[:, 0] * np.sin(b) - wind_xy[:, 1] * np.cos(b)
+    north = wind_xy[:, 0] * np.cos(b) + wind_xy[:, 1] * np.sin(b)
+    return (np.degrees(np.arctan2(east, north)) + 180.0) % 360.0, np.hypot(east, north)
 
 
 def _day_offsets(rows: np.ndarray) -> np.ndarray:

@@ -11,6 +11,10 @@ A checkpoint is a `torch.save` file of a plain dict, read back with
     seed      int
     arrays    dict str → torch.Tensor: the fitted numbers (NumPy arrays on the API side)
     state     dict str → tensors or nested dicts of tensors (network state dicts), may be empty
+    card      dict: the site it was trained at and its domain (`domain.ModelCard`)
+
+Version 1 files have no card: every one of them was fitted on TrajAir, so
+they are read with the TrajAir KBTP card.
 """
 
 from __future__ import annotations
@@ -22,8 +26,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from utm_predict.predict.domain import TRAJAIR_KBTP_CARD, ModelCard
+
 FORMAT = "utm_predict-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 class CheckpointError(ValueError):
@@ -38,6 +45,30 @@ class Checkpoint:
     seed: int
     arrays: dict[str, np.ndarray]
     state: dict[str, Any] = field(default_factory=dict)
+    card: ModelCard = TRAJAIR_KBTP_CARD
+
+    def describe(self) -> str:
+        """The model card as text: what `utm-predict model-info` prints."""
+        data = self.data
+        if "tlogs" in data:
+            trained_on = (f"{len(data['tlogs'])} recording(s), {data.get('hours', 0):.1f} h of traffic: "
+                          + ", ".join(data["tlogs"][:5]) + (" …" if len(data["tlogs"]) > 5 else ""))
+        elif "subsets" in data:
+            trained_on = f"TrajAir {', '.join(data['subsets'])}, {data.get('split', 'train')} split"
+        else:
+            trained_on = "not recorded"
+        windows = data.get("windows", data.get("train_windows", data.get("mixture_windows")))
+        lines = [
+            f"predictor   {self.kind}",
+            f"site        {self.card.site.describe()}",
+            f"domain      {self.card.domain.describe()}",
+            f"trained on  {trained_on}" + (f"; {windows} windows at stride {data.get('stride', '?')}"
+                                           if windows is not None else ""),
+            *([f"init from   {data['init_from']}"] if data.get("init_from") else []),
+            f"settings    {', '.join(f'{k}={v}' for k, v in self.settings.items() if not isinstance(v, dict))}",
+            f"seed        {self.seed}",
+        ]
+        return "\n".join(lines)
 
     def array(self, name: str) -> np.ndarray:
         try:
@@ -59,6 +90,7 @@ def save(path: str | Path, checkpoint: Checkpoint) -> Path:
         "seed": int(checkpoint.seed),
         "arrays": {name: torch.from_numpy(np.ascontiguousarray(a)) for name, a in checkpoint.arrays.items()},
         "state": checkpoint.state,
+        "card": checkpoint.card.to_dict(),
     }
     # Write then rename, so an interrupted save never leaves a half file under the real name.
     partial = path.with_name(path.name + ".partial")
@@ -78,14 +110,20 @@ def load(path: str | Path, kind: str | None = None) -> Checkpoint:
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a utm_predict checkpoint")
-    if payload.get("version") != FORMAT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format version {payload.get('version')} "
-                              f"(this build reads version {FORMAT_VERSION})")
-    missing = [key for key in ("kind", "settings", "data", "seed", "arrays") if key not in payload]
+    version = payload.get("version")
+    if version not in READABLE_VERSIONS:
+        raise CheckpointError(f"{path}: checkpoint format version {version} "
+                              f"(this build reads versions {', '.join(map(str, READABLE_VERSIONS))})")
+    required = ("kind", "settings", "data", "seed", "arrays") + (("card",) if version >= 2 else ())
+    missing = [key for key in required if key not in payload]
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks {', '.join(missing)}")
     if kind is not None and payload["kind"] != kind:
         raise CheckpointError(f"{path}: a {payload['kind']!r} checkpoint, not {kind!r}")
     arrays = {name: t.numpy() for name, t in payload["arrays"].items()}
+    try:
+        card = ModelCard.from_dict(payload["card"]) if version >= 2 else TRAJAIR_KBTP_CARD
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: unreadable model card ({type(exc).__name__}: {exc})") from None
     return Checkpoint(payload["kind"], payload["settings"], payload["data"], payload["seed"], arrays,
-                      payload.get("state", {}))
+                      payload.get("state", {}), card)

@@ -1,11 +1,13 @@
 """Where a trained model may be trusted, and the constant-velocity fallback outside it.
 
-A model trained on TrajAir knows KBTP's manned fixed-wing traffic within
-about 5 km of the field and below 6,000 ft; anywhere else, for any other
-aircraft class (UAVs, rotorcraft, gliders, balloons), or without the 11 s of
-gap-free history it was trained on, its output is an extrapolation nobody
-measured. Those aircraft are predicted by constant velocity instead, and each
-alert names the predictor that produced it.
+Every checkpoint carries a `ModelCard`: the site it was trained at (its frame)
+and its domain, the cylinder and aircraft classes its training traffic
+covered. A model trained on TrajAir knows KBTP's manned fixed-wing traffic
+within about 5 km of the field and below 6,000 ft; at another site, for any
+other aircraft class (UAVs, rotorcraft, gliders, balloons), or without the
+11 s of gap-free history it was trained on, its output is an extrapolation
+nobody measured. Those aircraft are predicted by constant velocity instead,
+and each alert names the predictor that produced it.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from utm_predict import geo
 from utm_predict.airspace import AircraftClass
 from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
@@ -38,6 +41,28 @@ class ModelDomain:
         known = np.fromiter((c in self.classes for c in classes), bool, len(classes))
         return inside.all(axis=-1) & known
 
+    @classmethod
+    def covering(cls, positions_km: np.ndarray, classes) -> "ModelDomain":
+        """The smallest domain holding every point of (…, 3) km training positions."""
+        points = np.asarray(positions_km, float).reshape(-1, 3)
+        if len(points) == 0:
+            raise ValueError("no training positions to take a model domain from")
+        return cls(float(np.hypot(points[:, 0], points[:, 1]).max()), float(points[:, 2].max()),
+                   frozenset(AircraftClass(c) for c in classes))
+
+    def to_dict(self) -> dict:
+        return {"radius_km": self.radius_km, "ceiling_km": self.ceiling_km,
+                "classes": sorted(c.value for c in self.classes)}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "ModelDomain":
+        return cls(float(values["radius_km"]), float(values["ceiling_km"]),
+                   frozenset(AircraftClass(c) for c in values["classes"]))
+
+    def describe(self) -> str:
+        return (f"within {self.radius_km:.1f} km of the threshold, below {self.ceiling_km * 1000:.0f} m MSL, "
+                f"classes {', '.join(sorted(c.value for c in self.classes))}")
+
 
 # TrajAir kept traffic within 5 km of KBTP and below 6,000 ft MSL (shared/data/trajair README);
 # measured from the runway 08 threshold the farthest training point is 5.87 km away. Its
@@ -45,6 +70,24 @@ class ModelDomain:
 # many of them without an emitter category.
 TRAJAIR_KBTP = ModelDomain(radius_km=5.9, ceiling_km=6000 * FOOT / 1000, classes=frozenset({
     AircraftClass.LIGHT, AircraftClass.SMALL, AircraftClass.LARGE, AircraftClass.UNKNOWN}))
+
+
+@dataclass(frozen=True)
+class ModelCard:
+    """Where a model was trained and where it may be trusted; saved in its checkpoint."""
+
+    site: geo.Site  # the frame it was trained in
+    domain: ModelDomain
+
+    def to_dict(self) -> dict:
+        return {"site": self.site.to_dict(), "domain": self.domain.to_dict()}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "ModelCard":
+        return cls(geo.Site.from_dict(values["site"]), ModelDomain.from_dict(values["domain"]))
+
+
+TRAJAIR_KBTP_CARD = ModelCard(geo.KBTP_SITE, TRAJAIR_KBTP)
 
 
 class GuardedPredictor:

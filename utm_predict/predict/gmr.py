@@ -15,6 +15,7 @@ import numpy as np
 
 from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict.base import FUTURE_STEPS, PAST_STEPS, PastBatch
+from utm_predict.predict.domain import TRAJAIR_KBTP_CARD, ModelCard
 from utm_predict.predict.mixture import (EMReport, GaussianMixture, LinearBasis, fit_gaussian_mixture,
                                          mixture_arrays, mixture_from_arrays)
 
@@ -60,7 +61,8 @@ class GMRPredictor:
     output_steps = FUTURE_STEPS
 
     def __init__(self, mixture: GaussianMixture, basis: LinearBasis | None, settings: GMRSettings,
-                 data: dict | None = None, seed: int = 0, chunk: int = 512) -> None:
+                 data: dict | None = None, seed: int = 0, chunk: int = 512,
+                 card: ModelCard = TRAJAIR_KBTP_CARD) -> None:
         expected = PAST_FEATURES + (basis.size if basis is not None else FUTURE_VALUES)
         if mixture.dim != expected:
             raise ValueError(f"mixture has {mixture.dim} dimensions, expected {expected}")
@@ -69,12 +71,14 @@ class GMRPredictor:
         self.settings = settings
         self.data = data or {}
         self.seed = seed
+        self.card = card
         self.chunk = chunk  # aircraft per sampling pass, bounds memory for big batches
         self.conditional = mixture.condition(slice(0, PAST_FEATURES))
 
     @classmethod
     def fit(cls, windows: Windows, settings: GMRSettings = GMRSettings(), seed: int = 0, data: dict | None = None,
-            progress: bool = True) -> tuple["GMRPredictor", EMReport]:
+            progress: bool = True, card: ModelCard = TRAJAIR_KBTP_CARD) -> tuple["GMRPredictor", EMReport]:
+        """Fit on `windows`, which are in the frame of `card.site`."""
         used = np.ones(len(windows), dtype=bool)
         if settings.max_speed_mps is not None:
             used = max_step_speed(windows) <= settings.max_speed_mps
@@ -86,7 +90,7 @@ class GMRPredictor:
         mixture, report = fit_gaussian_mixture(np.hstack([x, target]), settings.components, settings.reg_covar,
                                                settings.max_iter, settings.tol, seed=seed, progress=progress)
         data = dict(data or {}, windows=int(len(windows)), windows_left_out=int((~used).sum()))
-        return cls(mixture, basis, settings, data, seed), report
+        return cls(mixture, basis, settings, data, seed, card=card), report
 
     def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
         x = past_features(batch.positions)
@@ -108,7 +112,7 @@ class GMRPredictor:
 
     def to_checkpoint(self) -> ckpt.Checkpoint:
         arrays = mixture_arrays(self.mixture, self.basis)
-        return ckpt.Checkpoint("gmr", asdict(self.settings), self.data, self.seed, arrays)
+        return ckpt.Checkpoint("gmr", asdict(self.settings), self.data, self.seed, arrays, card=self.card)
 
     @classmethod
     def from_checkpoint(cls, checkpoint: ckpt.Checkpoint) -> "GMRPredictor":
@@ -119,7 +123,7 @@ class GMRPredictor:
         except TypeError as exc:
             raise ckpt.CheckpointError(f"gmr checkpoint settings do not match this build: {exc}") from None
         mixture, basis = mixture_from_arrays(checkpoint.array, settings.basis is not None)
-        return cls(mixture, basis, settings, checkpoint.data, checkpoint.seed)
+        return cls(mixture, basis, settings, checkpoint.data, checkpoint.seed, card=checkpoint.card)
 
     def save(self, path) -> None:
         ckpt.save(path, self.to_checkpoint())

@@ -25,6 +25,7 @@ import torch
 
 from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict.base import FUTURE_STEPS, PAST_STEPS, PastBatch, straight_between
+from utm_predict.predict.domain import TRAJAIR_KBTP_CARD, ModelCard
 from utm_predict.predict.guide import GuideConfig, GuideNet
 from utm_predict.predict.mixture import (EMReport, GaussianMixture, LinearBasis, fit_gaussian_mixture,
                                          mixture_arrays, mixture_from_arrays)
@@ -136,9 +137,10 @@ class TrajAirNetPredictor:
 
     stochastic = True
 
-    def __init__(self, net: GuideNet, name: str) -> None:
+    def __init__(self, net: GuideNet, name: str, card: ModelCard = TRAJAIR_KBTP_CARD) -> None:
         self.net = net.eval()
         self.name = name
+        self.card = card
         self.output_steps = net.config.output_steps
 
     def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
@@ -157,7 +159,8 @@ class GMRNetPredictor:
     output_steps = FUTURE_STEPS
 
     def __init__(self, net: GuideNet, mixture: GaussianMixture, basis: LinearBasis | None,
-                 settings: GMRNetSettings, data: dict | None = None, seed: int = 0) -> None:
+                 settings: GMRNetSettings, data: dict | None = None, seed: int = 0,
+                 card: ModelCard = TRAJAIR_KBTP_CARD) -> None:
         self.x_dim = PAST_FEATURES + net.config.output_steps * 3
         expected = self.x_dim + (basis.size if basis is not None else FUTURE_STEPS * 3)
         if mixture.dim != expected:
@@ -166,6 +169,7 @@ class GMRNetPredictor:
         self.mixture, self.basis, self.settings = mixture, basis, settings
         self.data = data or {}
         self.seed = seed
+        self.card = card
         self.conditional = mixture.condition(slice(0, self.x_dim))
         self.fast = FastConditional(self.conditional, PAST_FEATURES, mixture.weights @ mixture.means[:, :self.x_dim])
         self.y_dim = self.conditional.y_dim
@@ -208,7 +212,9 @@ class GMRNetPredictor:
 
     @classmethod
     def fit(cls, net: GuideNet, windows: Windows, settings: GMRNetSettings = GMRNetSettings(), seed: int = 0,
-            data: dict | None = None, progress: bool = True) -> tuple["GMRNetPredictor", EMReport]:
+            data: dict | None = None, progress: bool = True,
+            card: ModelCard = TRAJAIR_KBTP_CARD) -> tuple["GMRNetPredictor", EMReport]:
+        """Fit the mixture on `windows` (in the frame of `card.site`) and guides drawn from `net`."""
         draws = settings.guide_draws if settings.guide_source == "prior" else 1
         guide = cls.training_guides(net, windows, settings.guide_source, draws, seed)
         x = mixture_inputs(windows.past, guide)
@@ -219,7 +225,7 @@ class GMRNetPredictor:
         mixture, report = fit_gaussian_mixture(np.hstack([x, target]), settings.components, settings.reg_covar,
                                                settings.max_iter, settings.tol, seed=seed, progress=progress)
         data = dict(data or {}, mixture_windows=int(len(windows)))
-        return cls(net, mixture, basis, settings, data, seed), report
+        return cls(net, mixture, basis, settings, data, seed, card=card), report
 
     def to_checkpoint(self, trajair1: GuideNet | None = None, figures: dict | None = None) -> ckpt.Checkpoint:
         arrays = mixture_arrays(self.mixture, self.basis)
@@ -229,7 +235,7 @@ class GMRNetPredictor:
             settings["trajair1_config"] = _config_dict(trajair1.config)
             state["trajair1"] = trajair1.state_dict()
         data = dict(self.data, **({"figures": figures} if figures else {}))
-        return ckpt.Checkpoint("gmrnet", settings, data, self.seed, arrays, state)
+        return ckpt.Checkpoint("gmrnet", settings, data, self.seed, arrays, state, card=self.card)
 
     @classmethod
     def from_checkpoint(cls, checkpoint: ckpt.Checkpoint) -> "GMRNetPredictor":
@@ -241,7 +247,7 @@ class GMRNetPredictor:
         except TypeError as exc:
             raise ckpt.CheckpointError(f"gmrnet checkpoint settings do not match this build: {exc}") from None
         mixture, basis = mixture_from_arrays(checkpoint.array, fit_settings.basis is not None)
-        return cls(net, mixture, basis, fit_settings, checkpoint.data, checkpoint.seed)
+        return cls(net, mixture, basis, fit_settings, checkpoint.data, checkpoint.seed, card=checkpoint.card)
 
 
 def _config_dict(config: GuideConfig) -> dict:
@@ -268,7 +274,9 @@ def load_gmrnet(checkpoint: ckpt.Checkpoint) -> GMRNetPredictor:
 def load_trajair(checkpoint: ckpt.Checkpoint, name: str) -> TrajAirNetPredictor:
     """'trajair10': the GMR-net guide network itself; 'trajair1': the 120-point network stored beside it."""
     if name == "trajair10":
-        return TrajAirNetPredictor(_net_from(checkpoint, checkpoint.settings["guide_config"], "guide"), name)
+        return TrajAirNetPredictor(_net_from(checkpoint, checkpoint.settings["guide_config"], "guide"), name,
+                                   checkpoint.card)
     if "trajair1_config" not in checkpoint.settings:
         raise ckpt.CheckpointError(f"{checkpoint.kind} checkpoint holds no TrajAir1 network")
-    return TrajAirNetPredictor(_net_from(checkpoint, checkpoint.settings["trajair1_config"], "trajair1"), name)
+    return TrajAirNetPredictor(_net_from(checkpoint, checkpoint.settings["trajair1_config"], "trajair1"), name,
+                               checkpoint.card)

@@ -1,8 +1,9 @@
 """Predictors by name: what the config's `predictor` key and `--predictor` select.
 
 Each name has one `PredictorEntry`: its loader (taking an optional checkpoint
-path, None for the model shipped in `utm_predict/models/`), its domain and its
-trainer. A new predictor adds one loader and one entry.
+path, None for the model shipped in `utm_predict/models/`), its output grid,
+whether it is a learnt model (whose checkpoint's card says where it may be
+trusted) and its trainer. A new predictor adds one loader and one entry.
 """
 
 from __future__ import annotations
@@ -16,7 +17,10 @@ from pathlib import Path
 from utm_predict.predict.base import FUTURE_STEPS, Predictor
 from utm_predict.predict.checkpoint import CheckpointError
 from utm_predict.predict.cv import ConstantVelocityPredictor
-from utm_predict.predict.domain import TRAJAIR_KBTP, ModelDomain
+from utm_predict.predict.domain import ModelCard
+
+
+SHIPPED = ("gmrnet.pt", "gmr.pt")  # the checkpoints in utm_predict/models/
 
 
 def shipped_checkpoint(filename: str) -> Path:
@@ -71,7 +75,9 @@ class PredictorEntry:
     load(checkpoint): a ready predictor; checkpoint None takes the shipped model.
     output_steps: the future points it really predicts: 120 (1 Hz) or 12 (10 s, drawn
     straight between them at 1 Hz); only 1 Hz predictors can run the daemon.
-    domain: where its model was trained (None: it applies anywhere, as cv does).
+    learnt: its model was fitted to one site's traffic, and the loaded predictor's `card`
+    (`domain.ModelCard`, from its checkpoint) says which; False for one that applies
+    anywhere, as cv does.
     trainer: the offline function that fits it, as "module:function" so the
     daemon never imports training code; None when it cannot be trained.
     """
@@ -79,18 +85,18 @@ class PredictorEntry:
     name: str
     load: Callable[[str | Path | None], Predictor]
     output_steps: int
-    domain: ModelDomain | None
+    learnt: bool
     trainer: str | None
 
 
 ENTRIES: dict[str, PredictorEntry] = {e.name: e for e in (
-    PredictorEntry("cv", _load_cv, FUTURE_STEPS, None, None),
-    PredictorEntry("gmr", _load_gmr, FUTURE_STEPS, TRAJAIR_KBTP, "utm_predict.offline.training:train_gmr"),
-    PredictorEntry("gmrnet", _load_network("gmrnet"), FUTURE_STEPS, TRAJAIR_KBTP,
+    PredictorEntry("cv", _load_cv, FUTURE_STEPS, False, None),
+    PredictorEntry("gmr", _load_gmr, FUTURE_STEPS, True, "utm_predict.offline.training:train_gmr"),
+    PredictorEntry("gmrnet", _load_network("gmrnet"), FUTURE_STEPS, True,
                    "utm_predict.offline.training:train_gmrnet"),
     # The TrajAirNet baselines live in GMR-net's checkpoint and are trained with it.
-    PredictorEntry("trajair10", _load_network("trajair10"), 12, TRAJAIR_KBTP, None),
-    PredictorEntry("trajair1", _load_network("trajair1"), FUTURE_STEPS, TRAJAIR_KBTP, None),
+    PredictorEntry("trajair10", _load_network("trajair10"), 12, True, None),
+    PredictorEntry("trajair1", _load_network("trajair1"), FUTURE_STEPS, True, None),
 )}
 
 
@@ -119,9 +125,9 @@ def load_predictor(name: str, checkpoint: str | Path | None = None) -> Predictor
     return entry(name).load(checkpoint)
 
 
-def domain_of(name: str) -> ModelDomain | None:
-    """Where the named predictor's model was trained, None for one that applies anywhere."""
-    return entry(name).domain
+def card_of(predictor: Predictor) -> ModelCard | None:
+    """Where a loaded predictor's model was trained and may be trusted; None for one that applies anywhere."""
+    return predictor.card if entry(predictor.name).learnt else None
 
 
 def trainer_of(name: str) -> Callable:

@@ -1,0 +1,186 @@
+"""Recorded tlogs → training windows, through the daemon's own decoding and Kalman tracking.
+
+The recordings are read as one stream, in the order given (a folder's tlogs
+in name order, which `run --record` makes time order). Every whole second of
+message time, each tracked aircraft heard within the last `MAX_GAP_S` gives one
+row: its filtered position at that second in the site's model frame, the
+wind of the moment along the model axes (WIND messages, else the config's),
+exactly what the daemon would feed a predictor. Aircraft of classes the model
+is not for are left out. Rows then become TrajAir-style rows: a group is a
+stretch of traffic cut where the airspace is empty, at a UTC midnight or where
+message time jumps back (another recording); the frame is the second of the
+UTC day. `trajair.windows_from_rows` cuts the same 131-frame windows from
+them as from the TrajAir files.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from utm_predict import geo
+from utm_predict.airspace import AircraftClass, AirspaceRules
+from utm_predict.config import Config
+from utm_predict.daemon import WIND_MESSAGES, wind_along_model_axes
+from utm_predict.mavlink.decode import Decoder
+from utm_predict.mavlink.source import open_source
+from utm_predict.mavlink.tlog import MAX_BACKSTEP_S
+from utm_predict.offline.trajair import Windows, windows_from_rows
+from utm_predict.rejects import Rejects
+from utm_predict.tracking import MAX_GAP_S, TrackTable
+
+log = logging.getLogger(__name__)
+
+SECONDS_PER_DAY = 86400
+ICAO_CODES = 1 << 24  # ADS-B ids keep their address as the aircraft number; others are numbered above
+
+
+def tlog_paths(items: Sequence[str | Path]) -> list[Path]:
+    """Files as given and every *.tlog in a folder (name order), each once."""
+    paths: list[Path] = []
+    for item in items:
+        item = Path(item)
+        if item.is_dir():
+            found = sorted(item.glob("*.tlog"))
+            if not found:
+                raise FileNotFoundError(f"no .tlog files in {item}")
+            paths.extend(found)
+        elif item.is_file():
+            paths.append(item)
+        else:
+            raise FileNotFoundError(f"tlog not found: {item}")
+    unique = list(dict.fromkeys(p.resolve() for p in paths))
+    return unique
+
+
+@dataclass(frozen=True)
+class RecordedTraffic:
+    """Rows (R, 8) in `trajair.ROW_FIELDS` order, and what went into them."""
+
+    rows: np.ndarray
+    seconds: int  # seconds of message time with at least one aircraft kept
+    aircraft: int
+    messages: int
+    rejects: dict[str, int]
+
+    @property
+    def hours(self) -> float:
+        return self.seconds / 3600.0
+
+
+class _RowBuilder:
+    """The daemon's decoder and track table over a message stream, sampled every whole second."""
+
+    def __init__(self, cfg: Config, classes: frozenset[AircraftClass]) -> None:
+        site = geo.Site.from_reference(cfg.reference)
+        self.frame_map = geo.FrameMap.between(site.local_frame(), site.runway_frame())
+        self.rejects = Rejects()
+        self.decoder = Decoder.from_config(cfg, self.rejects)
+        self.tracks = TrackTable(cfg.tracking, cfg.identity, AirspaceRules.from_config(cfg), self.rejects)
+        self.default_wind = wind_along_model_axes(cfg.wind.from_deg, cfg.wind.speed_ms, self.frame_map)
+        self.wind = self.default_wind
+        self.classes = classes
+        self.codes: dict[str, int] = {}
+        self.parts: list[np.ndarray] = []
+        self.group = 0
+        self.group_day: int | None = None
+        self.airspace_empty = True
+        self.now: float | None = None
+        self.next_second: int | None = None
+        self.messages = 0
+        self.seconds = 0
+
+    def feed(self, time: float, msg) -> None:
+        self.messages += 1
+        if self.now is not None and time < self.now - MAX_BACKSTEP_S:
+            self._new_recording()
+        if self.now is None or time >= self.now:  # a slightly late report is applied, as the daemon does
+            self._advance(time)
+            self.now = time
+        kind = msg.get_type()
+        if kind in WIND_MESSAGES:
+            wind = self.decoder.wind(msg)
+            if wind is not None:
+                self.wind = self.frame_map.velocity_to_model(wind)
+            return
+        obs = self.decoder.decode(msg, time, 0)
+        if obs is not None:
+            self.tracks.update(obs)
+
+    def _new_recording(self) -> None:
+        self.tracks.reset()
+        self.wind = self.default_wind
+        self.now = self.next_second = None
+        self.airspace_empty = True
+
+    def _advance(self, time: float) -> None:
+        if self.next_second is None or (len(self.tracks) == 0 and time - self.next_second > 1):
+            self.next_second = math.ceil(time)
+        while time >= self.next_second:
+            self._sample(self.next_second)
+            self.next_second += 1
+
+    def _sample(self, second: int) -> None:
+        self.tracks.prune(second)
+        snapshot = self.tracks.snapshot(second)
+        fresh = np.array([second - self.tracks.track(a).time <= MAX_GAP_S for a in snapshot.ids], dtype=bool)
+        keep = fresh & np.array([c in self.classes for c in snapshot.classes], dtype=bool)
+        day = second // SECONDS_PER_DAY
+        if not keep.any():
+            self.airspace_empty = True
+            return
+        if self.airspace_empty or day != self.group_day:
+            self.group += 1
+            self.group_day = day
+            self.airspace_empty = False
+        ids = [a for a, k in zip(snapshot.ids, keep) if k]
+        xyz = self.frame_map.to_model(snapshot.positions[keep, -1])
+        part = np.empty((len(ids), 8))
+        part[:, 0] = self.group
+        part[:, 1] = second - day * SECONDS_PER_DAY
+        part[:, 2] = [self._code(a) for a in ids]
+        part[:, 3:6] = xyz
+        part[:, 6:8] = self.wind
+        self.parts.append(part)
+        self.seconds += 1
+
+    def _code(self, aircraft_id: str) -> int:
+        code = self.codes.get(aircraft_id)
+        if code is None:
+            is_icao = len(aircraft_id) == 6 and all(c in "0123456789ABCDEF" for c in aircraft_id)
+            code = int(aircraft_id, 16) if is_icao else ICAO_CODES + len(self.codes)
+            self.codes[aircraft_id] = code
+        return code
+
+    def rows(self) -> np.ndarray:
+        if not self.parts:
+            return np.zeros((0, 8))
+        rows = np.concatenate(self.parts)
+        # TrajAir order: (group, aircraft, frame).
+        return rows[np.lexsort((rows[:, 1], rows[:, 2], rows[:, 0]))]
+
+
+def read_traffic(paths: Iterable[str | Path], cfg: Config, classes: Iterable[AircraftClass]) -> RecordedTraffic:
+    """Every kept aircraft's 1 Hz filtered positions in the recordings, as TrajAir-style rows."""
+    builder = _RowBuilder(cfg, frozenset(classes))
+    for path in paths:
+        with open_source(str(path), builder.rejects) as source:
+            for time, msg in source:
+                builder.feed(time, msg)
+    rows = builder.rows()
+    log.info("recordings: %d messages, %.1f h with traffic kept, %d aircraft, %d rows, %d rejected",
+             builder.messages, builder.seconds / 3600, len(np.unique(rows[:, 2])), len(rows), builder.rejects.total)
+    return RecordedTraffic(rows, builder.seconds, int(len(np.unique(rows[:, 2]))), builder.messages,
+                           dict(builder.rejects.counts))
+
+
+def load_tlog_windows(paths: Sequence[str | Path], cfg: Config, classes: Iterable[AircraftClass],
+                      stride: int = 10) -> tuple[Windows, RecordedTraffic]:
+    """The prediction windows of recorded traffic (see the module docstring)."""
+    traffic = read_traffic(paths, cfg, classes)
+    return windows_from_rows(traffic.rows, stride), traffic
