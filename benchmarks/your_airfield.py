@@ -48,7 +48,8 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 # Another site for the frame check: Zurich's latitude, runway 14's heading, KBTP's elevation (the
 # model's z is the altitude above mean sea level, so a model only transfers to a field as high).
-ELSEWHERE = geo.Site(47.4582, 8.5480, geo.KBTP_SITE.elevation_m, 137.0)
+HOME = geo.Site.from_reference(config.load().reference)
+ELSEWHERE = geo.Site(47.4582, 8.5480, HOME.elevation_m, 137.0)
 
 
 def convert_splits(data: Path, work: Path, split: str, subsets: list[str]) -> list[Path]:
@@ -127,7 +128,7 @@ def frames(data: Path, work: Path, subsets: list[str]) -> tuple[str, dict]:
     for tlog in tlogs:
         moved = work / "moved" / tlog.name
         moved.parent.mkdir(parents=True, exist_ok=True)
-        relocate_tlog(tlog, moved, geo.KBTP_SITE, ELSEWHERE)
+        relocate_tlog(tlog, moved, HOME, ELSEWHERE)
         runs = {}
         for label, path, sets in (("kbtp", tlog, []),
                                   ("elsewhere", moved, site_overrides + [f"checkpoint={moved_model}"])):

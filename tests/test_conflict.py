@@ -218,3 +218,26 @@ def test_broad_phase_never_drops_a_pair_that_loses_separation() -> None:
                 expected[(f"{i:02d}", f"{j:02d}")] = los.any(axis=-1).mean()
     assert len(expected) > 3
     assert {c.aircraft: c.probability for c in conflicts} == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_pruned_narrow_phase_equals_the_brute_force_one_on_dense_scenes(seed: int) -> None:
+    """150 aircraft in a 6 km terminal area, five wandering samples each, manned and UAS, some on
+    the ground: the same conflicts, first-loss seconds and closest approaches to the last bit."""
+    from tests.brute_force_narrow import BruteForceDetector
+
+    rng = np.random.default_rng(seed)
+    a, s = 150, 5
+    now = np.column_stack([rng.uniform(-3000, 3000, (a, 2)), rng.uniform(0, 900, a)])
+    velocity = np.column_stack([rng.normal(0, 30, (a, 2)), rng.normal(0, 2, a)])
+    t = np.arange(1, 121)[None, None, :, None]
+    wander = np.cumsum(rng.normal(0, 2.0, (a, s, 120, 3)), axis=2)  # samples that turn and climb apart
+    samples = now[:, None, None] + t * velocity[:, None, None] + wander
+    uas = rng.random(a) < 0.4
+    state = _state(a, on_ground=rng.random(a) < 0.05, manned_at_field_level=(now[:, 2] < 30) & ~uas, manned=~uas)
+    ids = [f"{k:03d}" for k in range(a)]
+    rules = AirspaceRules.from_config(config.load())
+    pruned = ConflictDetector(rules, 120).detect(ids, now, samples, state)
+    brute = BruteForceDetector(rules, 120).detect(ids, now, samples, state)
+    assert len(brute) > 20
+    assert pruned == brute

@@ -28,8 +28,12 @@ from scipy.spatial import cKDTree
 
 from utm_predict.airspace import AirspaceRules, AirspaceState
 
-# Elements of one (pairs × S × S × seconds) block: bounds the narrow phase's memory (~100 MB peak).
-CHUNK_ELEMENTS = 1_000_000
+# Elements of one (pairs × S × S × seconds) block: bounds the narrow phase's memory.
+CHUNK_ELEMENTS = 4_000_000
+# Seconds of one time chunk of the narrow phase's pruning.
+CHUNK_S = 10
+# (pair, sample pair, chunk) items compared second by second in one pass.
+ITEMS_PER_PASS = 50_000
 
 
 @dataclass(frozen=True)
@@ -99,12 +103,16 @@ class ConflictDetector:
         self.last_candidate_pairs = len(first)
         conflicts = []
         s = future.shape[1]
+        if len(first):
+            # Once per cycle, not per pair: each aircraft's seconds in chunks and the boxes around them.
+            chunked = _chunked(future)
+            sample_low, sample_high = _sample_boxes(future)
+            boxes = (sample_low, sample_high, sample_low.min(axis=1), sample_high.max(axis=1))
         pairs_per_chunk = max(1, CHUNK_ELEMENTS // (s * s * future.shape[2]))
         for start in range(0, len(first), pairs_per_chunk):
             i, j = first[start:start + pairs_per_chunk], second[start:start + pairs_per_chunk]
             h_sep, v_sep = self.rules.minima(state, i, j)
-            losing, first_loss, min_h, min_v, current = self._narrow(now[i], now[j], future[i], future[j],
-                                                                      h_sep, v_sep)
+            losing, first_loss, min_h, min_v, current = self._narrow(now, chunked, boxes, i, j, h_sep, v_sep)
             for n, k in enumerate(losing):
                 conflicts.append(Conflict(tuple(sorted((ids[i[k]], ids[j[k]]))), first_loss[n], s * s,
                                           float(min_h[n]), float(min_v[n]), bool(current[n])))
@@ -140,44 +148,104 @@ class ConflictDetector:
         order = np.lexsort((j[keep], i[keep]))  # repeatable order, whatever the tree returns
         return i[keep][order], j[keep][order]
 
-    def _narrow(self, now_a, now_b, future_a, future_b, h_sep, v_sep):
-        """The pairs that lose separation: their indices, each one's sorted first-loss seconds,
-        distances at the closest approach and whether separation is lost now."""
+    def _narrow(self, now, chunked, boxes, i, j, h_sep, v_sep):
+        """The pairs (i, j) that lose separation: their indices, each one's sorted first-loss
+        seconds, distances at the closest approach and whether separation is lost now.
+
+        Pruned in three steps, each exact: (1) per pair and CHUNK_S-second chunk, the boxes of
+        all of each aircraft's samples; (2) within the chunks whose boxes come within the
+        minima, the box of each sample; (3) every second of the sample pairs and chunks left.
+        A sample pair outside the minima on one axis of its boxes cannot lose separation
+        there, and its severity max(h/H, v/V) is at least 1, so the closest approach of a
+        losing pair (severity under 1) is always among the seconds compared.
+        """
+        p, s = len(i), chunked.shape[1]
         h_sep2, v_sep2 = h_sep**2, v_sep**2  # (P,)
-        gap_now = now_a - now_b  # (P, 3)
+        gap_now = now[i] - now[j]  # (P, 3)
         h2_now = gap_now[:, 0] ** 2 + gap_now[:, 1] ** 2
         v2_now = gap_now[:, 2] ** 2
         current = (h2_now < h_sep2) & (v2_now < v_sep2)
 
-        # Coordinate-major copies, so each squared gap (P, Sa, Sb, T) is built from contiguous rows.
-        a, b = np.moveaxis(future_a, -1, 0).copy(), np.moveaxis(future_b, -1, 0).copy()
+        sample_low, sample_high, low, high = boxes
+        margin = np.column_stack([h_sep, h_sep, v_sep])  # (P, 3)
+        near = np.all((low[i] <= high[j] + margin[:, None]) & (low[j] <= high[i] + margin[:, None]), axis=-1)
+        pair, chunk = np.nonzero(near)  # (P, C) → the pair and chunk of each near item
+        m = margin[pair][:, None, None]
+        ia, ib = i[pair], j[pair]
+        sample_near = np.all((sample_low[ia, :, chunk][:, :, None] <= sample_high[ib, :, chunk][:, None] + m)
+                             & (sample_low[ib, :, chunk][:, None] <= sample_high[ia, :, chunk][:, :, None] + m),
+                             axis=-1)
+        item, sa, sb = np.nonzero(sample_near)  # the sample pairs of each item that may lose separation
+        items = (pair[item], chunk[item], sa, sb)
 
-        def squared_gap(axis):
-            d = a[axis][:, :, None] - b[axis][:, None]
-            return np.multiply(d, d, out=d)
+        first = np.full((p, s * s), np.inf)  # first second of loss of each sample pair
+        best = np.full(p, np.inf)  # smallest severity, squared
+        for q, c, ka, kb, h2, v2 in _passes(chunked, i, j, items):
+            los = (h2 < h_sep2[q, None]) & (v2 < v_sep2[q, None])
+            hit = los.any(axis=1)
+            np.minimum.at(first, (q[hit], ka[hit] * s + kb[hit]), c[hit] * CHUNK_S + los[hit].argmax(axis=1) + 1.0)
+            # fmin: the padded seconds past the lookahead are NaN.
+            np.fmin.at(best, q, np.fmin.reduce(np.maximum(h2 / h_sep2[q, None], v2 / v_sep2[q, None]), axis=1))
 
-        h2 = squared_gap(0)
-        h2 += squared_gap(1)
-        v2 = squared_gap(2)
-        los = (h2 < h_sep2[:, None, None, None]) & (v2 < v_sep2[:, None, None, None])
-        lost = los.any(axis=-1)  # (P, Sa, Sb)
-        losing = np.flatnonzero(current | lost.any(axis=(1, 2)))
-        current, lost, los = current[losing], lost[losing], los[losing]
-        n = len(losing)
-        # First second of loss of every sample pair, inf where it never loses separation.
-        first_second = np.where(lost, los.argmax(axis=-1) + 1, np.inf).reshape(n, lost.shape[1] * lost.shape[2])
-        first_loss = [(0.0,) * first_second.shape[1] if now_lost else tuple(np.sort(row[np.isfinite(row)]).tolist())
-                      for row, now_lost in zip(first_second, current.tolist())]
-        if n == 0:
+        losing = np.flatnonzero(current | np.isfinite(first).any(axis=1))
+        current, first = current[losing], first[losing]
+        first_loss = [(0.0,) * (s * s) if now_lost else tuple(np.sort(row[np.isfinite(row)]).tolist())
+                      for row, now_lost in zip(first, current.tolist())]
+        if len(losing) == 0:
             nothing = np.zeros(0)
             return losing, first_loss, nothing, nothing, current
-        h2, v2 = h2[losing].reshape(n, -1), v2[losing].reshape(n, -1)
-        h_sep2, v_sep2 = h_sep2[losing], v_sep2[losing]
-        severity = np.maximum(h2 / h_sep2[:, None], v2 / v_sep2[:, None])  # max(h/H, v/V), squared
-        closest = severity.argmin(axis=1)
-        rows = np.arange(n)
+        h2_min, v2_min = _closest(chunked, i, j, items, losing, best[losing], h_sep2, v_sep2)
         h2_now, v2_now = h2_now[losing], v2_now[losing]
-        later = severity[rows, closest] < np.maximum(h2_now / h_sep2, v2_now / v_sep2)
-        min_h = np.sqrt(np.where(later, h2[rows, closest], h2_now))
-        min_v = np.sqrt(np.where(later, v2[rows, closest], v2_now))
+        later = best[losing] < np.maximum(h2_now / h_sep2[losing], v2_now / v_sep2[losing])
+        min_h = np.sqrt(np.where(later, h2_min, h2_now))
+        min_v = np.sqrt(np.where(later, v2_min, v2_now))
         return losing, first_loss, min_h, min_v, current
+
+
+
+def _passes(chunked: np.ndarray, i: np.ndarray, j: np.ndarray, items: tuple):
+    """Squared horizontal and vertical gaps (M, CHUNK_S) of the (pair, chunk, sample a, sample b)
+    items, ITEMS_PER_PASS at a time, with the items' pair, chunk and sample indices."""
+    pair, chunk, sa, sb = items
+    for start in range(0, len(pair), ITEMS_PER_PASS):
+        part = slice(start, start + ITEMS_PER_PASS)
+        q, c, ka, kb = pair[part], chunk[part], sa[part], sb[part]
+        d = chunked[i[q], ka, c] - chunked[j[q], kb, c]  # (M, CHUNK_S, 3)
+        yield q, c, ka, kb, d[..., 0] ** 2 + d[..., 1] ** 2, d[..., 2] ** 2
+
+
+def _closest(chunked, i, j, items, losing, best, h_sep2, v_sep2):
+    """Squared horizontal and vertical distance at each losing pair's smallest severity `best`:
+    the first such second in (sample a, sample b, second) order, as a full scan would pick."""
+    s, seconds = chunked.shape[1], chunked.shape[2] * chunked.shape[3]
+    position = np.full(len(i), -1)
+    position[losing] = np.arange(len(losing))
+    keep = position[items[0]] >= 0
+    found = []
+    for q, c, ka, kb, h2, v2 in _passes(chunked, i, j, tuple(x[keep] for x in items)):
+        severity = np.maximum(h2 / h_sep2[q, None], v2 / v_sep2[q, None])
+        row, second = np.nonzero(severity == best[position[q]][:, None])
+        flat = (ka[row] * s + kb[row]) * seconds + c[row] * CHUNK_S + second
+        found.append((position[q[row]], flat, h2[row, second], v2[row, second]))
+    where, flat, h2, v2 = (np.concatenate(x) for x in zip(*found))
+    order = np.full(len(losing), np.iinfo(np.int64).max)
+    np.minimum.at(order, where, flat)
+    chosen = flat == order[where]
+    h2_min, v2_min = np.full(len(losing), np.inf), np.full(len(losing), np.inf)
+    h2_min[where[chosen]], v2_min[where[chosen]] = h2[chosen], v2[chosen]
+    return h2_min, v2_min
+
+
+def _chunked(future: np.ndarray) -> np.ndarray:
+    """(A, S, T, 3) → (A, S, chunks, CHUNK_S, 3), the seconds past T NaN (never a loss)."""
+    a, s, t, _ = future.shape
+    chunks = -(-t // CHUNK_S)
+    out = np.full((a, s, chunks * CHUNK_S, 3), np.nan)
+    out[:, :, :t] = future
+    return out.reshape(a, s, chunks, CHUNK_S, 3)
+
+
+def _sample_boxes(future: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per aircraft, sample and CHUNK_S-second chunk, the (A, S, chunks, 3) low and high corners."""
+    starts = np.arange(0, future.shape[2], CHUNK_S)
+    return np.minimum.reduceat(future, starts, axis=2), np.maximum.reduceat(future, starts, axis=2)

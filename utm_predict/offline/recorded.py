@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from utm_predict import geo
 from utm_predict.airspace import AircraftClass, AirspaceRules
@@ -168,10 +169,14 @@ class _RowBuilder:
 def read_traffic(paths: Iterable[str | Path], cfg: Config, classes: Iterable[AircraftClass]) -> RecordedTraffic:
     """Every kept aircraft's 1 Hz filtered positions in the recordings, as TrajAir-style rows."""
     builder = _RowBuilder(cfg, frozenset(classes))
-    for path in paths:
-        with open_source(str(path), builder.rejects) as source:
-            for time, msg in source:
-                builder.feed(time, msg)
+    paths = list(paths)
+    with tqdm(desc="reading recordings", unit=" msg", unit_scale=True, mininterval=5, leave=False) as progress:
+        for number, path in enumerate(paths, 1):
+            progress.set_postfix_str(f"file {number}/{len(paths)}", refresh=False)
+            with open_source(str(path), builder.rejects) as source:
+                for time, msg in source:
+                    builder.feed(time, msg)
+                    progress.update()
     rows = builder.rows()
     log.info("recordings: %d messages, %.1f h with traffic kept, %d aircraft, %d rows, %d rejected",
              builder.messages, builder.seconds / 3600, len(np.unique(rows[:, 2])), len(rows), builder.rejects.total)
