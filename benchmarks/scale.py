@@ -13,11 +13,24 @@ one scene, as in the daemon. Every second each aircraft reports once
 (through the tracker, as a decoded ADSB_VEHICLE would) and the daemon runs
 one cycle: tracking, prediction, conflict detection and alerts.
 
-Prints cycle time p50/p99 after the first 11 s (the history the model needs)
-and the process's resident memory; it does not pass or fail. Target: p99
-under 1 s at N = 500.
+With `--dense` every aircraft flies in the one terminal area instead: the
+TrajAir tracks of different days overlaid on KBTP (some of them leave the
+model's 5.9 km domain and are predicted by cv), and a share (`--uas-share`)
+of slow low UAS on straight lines within 3 km of the threshold, 20 to 120 m
+above the field, predicted by cv as the domain rules say. Most pairs are then
+near each other, which is what the narrow phase has to carry.
+
+Prints cycle time p50/p99 after the first 11 s (the history the model needs),
+the median time of each stage (prediction with tracking's snapshot, broad
+phase, narrow phase, alerts), candidate pairs and the process's resident
+memory; it does not pass or fail. Targets: spread, p99 under 250 ms at
+N = 1000; dense, p99 under 1 s at N = 500 and 2 s at N = 1000 (GMR-net),
+150 ms at N = 1000 (cv); under 1 GiB.
 
     python benchmarks/scale.py [--data ../shared/data/trajair] [--sizes 10,100,500,1000] [--predictor gmrnet]
+    python benchmarks/scale.py --dense [--sizes 100,250,500,1000] [--uas-share 0.3] [--predictor cv]
+
+`tracking.max_aircraft` is lifted to the largest N, so every aircraft is tracked.
 """
 
 from __future__ import annotations
@@ -92,27 +105,53 @@ def airborne_segments(data_dir: Path, seconds: int) -> np.ndarray:
     return np.array(segments).reshape(-1, seconds, 3)
 
 
-def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int) -> np.ndarray:
-    """Seconds of each cycle after the history has filled, with one aircraft per track."""
+def uas_lines(n: int, seconds: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, seconds, 3) m ENU: slow low UAS on straight lines within 3 km of the reference."""
+    start = np.column_stack([rng.uniform(-3000, 3000, (n, 2)), rng.uniform(20, 120, n)])
+    heading = rng.uniform(0, 2 * np.pi, n)
+    speed = rng.uniform(3, 15, n)
+    velocity = np.column_stack([speed * np.sin(heading), speed * np.cos(heading), np.zeros(n)])
+    return start[:, None] + np.arange(seconds)[None, :, None] * velocity[:, None]
+
+
+def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
+                uas_m: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float], int]:
+    """Seconds of each cycle after the history has filled, with one aircraft per track (and UAS),
+    the median seconds of each stage, and the median candidate pairs."""
     daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[])
     daemon.predictor = TiledAirfields(daemon.predictor)
     n, seconds, _ = tracks_km.shape
     positions = daemon.frame_map.to_enu(tracks_km + tile_offsets_km(n, per_airfield)[:, None])  # (N, T, 3) m
+    classes = [AircraftClass.UNKNOWN] * n
+    if uas_m is not None:
+        positions = np.concatenate([positions, uas_m])
+        classes += [AircraftClass.UAV] * len(uas_m)
     velocity = np.gradient(positions, axis=1)  # m/s: 1 s apart
-    ids = [f"{0x100000 + i:06X}" for i in range(n)]
-    durations = []
+    ids = [f"{0x100000 + i:06X}" for i in range(len(positions))]
+    durations, stages, pairs = [], [], []
+    detector = daemon.pipeline.detector
     for second in range(seconds):
         now = START_TIME + second
         for i, aircraft in enumerate(ids):
-            daemon.tracks.update(Observation(aircraft, now - 0.5, positions[i, second], velocity[i, second], "adsb",
-                                             AircraftClass.UNKNOWN))
+            daemon.tracks.update(Observation(aircraft, now - 0.5, positions[i, second], velocity[i, second],
+                                             "own_uav" if classes[i] is AircraftClass.UAV else "adsb", classes[i]))
+        # The daemon's cycle, stage by stage.
         started = time.perf_counter()
-        daemon.cycle(now)
-        durations.append(time.perf_counter() - started)
+        prediction = daemon.predict(now)
+        predicted = time.perf_counter()
+        conflicts = daemon.pipeline.detect(prediction)
+        detected = time.perf_counter()
+        daemon.pipeline.update(now, conflicts, prediction)
+        finished = time.perf_counter()
+        durations.append(finished - started)
+        stages.append((predicted - started, detector.last_broad_s, detector.last_narrow_s, finished - detected))
+        pairs.append(detector.last_candidate_pairs)
     used = daemon.predictions.most_common()
     print(f"  aircraft-cycles by predictor: {', '.join(f'{k} {v}' for k, v in used)}; "
           f"alerts raised {daemon.events['raised']}", flush=True)
-    return np.array(durations[PAST_STEPS:])
+    median = np.median(np.array(stages[PAST_STEPS:]), axis=0)
+    return (np.array(durations[PAST_STEPS:]), dict(zip(("predict", "broad", "narrow", "alerts"), median)),
+            int(np.median(pairs[PAST_STEPS:])))
 
 
 def rss_mib() -> float:
@@ -125,29 +164,41 @@ def rss_mib() -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "trajair")
-    parser.add_argument("--sizes", default="10,100,500,1000")
+    parser.add_argument("--sizes", default=None, help="aircraft counts (default 10,100,500,1000; dense 100,250,500,1000)")
     parser.add_argument("--predictor", default="gmrnet")
     parser.add_argument("--per-airfield", type=int, default=10, help="aircraft flying at each airfield copy")
+    parser.add_argument("--dense", action="store_true", help="every aircraft in one terminal area, with UAS")
+    parser.add_argument("--uas-share", type=float, default=0.3, help="dense: share of the N that are UAS")
     parser.add_argument("--seconds", type=int, default=PAST_STEPS + 40, help="seconds fed per size")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
     if not args.data.is_dir():
         print(f"TrajAir data not found at {args.data}; nothing to measure")
         return 0
-    cfg = config.load(overrides=[f"predictor={args.predictor}", *args.overrides])
+    sizes = [int(s) for s in (args.sizes or ("100,250,500,1000" if args.dense else "10,100,500,1000")).split(",")]
+    cfg = config.load(overrides=[f"predictor={args.predictor}", f"tracking.max_aircraft={max(sizes)}",
+                                 *args.overrides])
     segments = airborne_segments(args.data, args.seconds)
     rng = np.random.default_rng(0)
+    layout = (f"dense: all in one terminal area, {args.uas_share:.0%} UAS" if args.dense
+              else f"spread: {args.per_airfield} aircraft per airfield copy")
     print(f"{len(segments)} airborne {args.seconds}-s tracks from TrajAir; predictor {cfg.predictor}, "
-          f"{cfg.samples} samples, {args.per_airfield} aircraft per airfield copy, "
-          f"separation {cfg.separation.horizontal_m:.0f} m / {cfg.separation.vertical_m:.0f} m")
-    for n in (int(s) for s in args.sizes.split(",")):
-        if n > len(segments):
+          f"{cfg.samples} samples, {layout}, separation {cfg.separation.horizontal_m:.0f} m / "
+          f"{cfg.separation.vertical_m:.0f} m (UAS {cfg.separation_uas.horizontal_m:.0f} m / "
+          f"{cfg.separation_uas.vertical_m:.0f} m)")
+    for n in sizes:
+        uas = round(n * args.uas_share) if args.dense else 0
+        if n - uas > len(segments):
             print(f"N = {n}: only {len(segments)} tracks, skipped")
             continue
         before = rss_mib()
-        d = cycle_times(cfg, segments[rng.choice(len(segments), n, replace=False)], args.per_airfield) * 1000
+        tracks = segments[rng.choice(len(segments), n - uas, replace=False)]
+        d, stage, pairs = cycle_times(cfg, tracks, n if args.dense else args.per_airfield,
+                                      uas_lines(uas, args.seconds, rng) if uas else None)
+        d *= 1000
         print(f"N = {n:5d}: cycle p50 {np.median(d):7.1f} ms, p99 {np.percentile(d, 99):7.1f} ms, "
-              f"max {d.max():7.1f} ms; RSS {before:.0f} -> {rss_mib():.0f} MiB "
+              f"max {d.max():7.1f} ms; stages p50 " + ", ".join(f"{k} {v * 1000:.1f}" for k, v in stage.items())
+              + f" ms; {pairs} candidate pairs; RSS {before:.0f} -> {rss_mib():.0f} MiB "
               f"(peak {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB)", flush=True)
     return 0
 

@@ -73,6 +73,7 @@ class Tracking:
     gate_speed_ms: float
     max_report_age_s: float
     min_height_m: float
+    max_aircraft: int  # tracks at once; beyond it the aircraft farthest from the reference give way
     measurement_noise_horizontal_m: float
     measurement_noise_vertical_m: float
     process_noise_horizontal_ms2: float
@@ -338,6 +339,7 @@ def from_mapping(m: dict[str, Any]) -> Config:
             _number(t["gate_speed_ms"], "tracking.gate_speed_ms", 0.0, low_open=True),
             _number(t["max_report_age_s"], "tracking.max_report_age_s", 0.0),
             _number(t["min_height_m"], "tracking.min_height_m", high=0.0),
+            _integer(t["max_aircraft"], "tracking.max_aircraft", 2),
             _number(t["measurement_noise_horizontal_m"], "tracking.measurement_noise_horizontal_m", 0.0, low_open=True),
             _number(t["measurement_noise_vertical_m"], "tracking.measurement_noise_vertical_m", 0.0, low_open=True),
             _number(t["process_noise_horizontal_ms2"], "tracking.process_noise_horizontal_ms2", 0.0, low_open=True),

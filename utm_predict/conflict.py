@@ -21,6 +21,7 @@ every sample of the other at every second, vectorised over pairs.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,7 +82,9 @@ class ConflictDetector:
         self.lookahead_steps = int(lookahead_s)  # whole seconds of the 1 Hz samples
         if self.lookahead_steps < 1:
             raise ValueError("lookahead_s must be at least 1 s")
-        self.last_candidate_pairs = 0  # pairs that passed the broad phase in the last detect()
+        # Measurements of the last detect(): pairs past the broad phase, seconds in each phase.
+        self.last_candidate_pairs = 0
+        self.last_broad_s = self.last_narrow_s = 0.0
 
     def detect(self, ids: list[str], now_positions: np.ndarray, samples: np.ndarray, state: AirspaceState,
                exempt: np.ndarray | None = None) -> list[Conflict]:
@@ -99,8 +102,10 @@ class ConflictDetector:
             raise ValueError(f"detect: expected ids A, now (A, 3), samples (A, S, >={self.lookahead_steps}, 3), "
                              f"state of A aircraft; got {a}, {now.shape}, {samples.shape}, {len(state)}")
         future = samples[:, :, :self.lookahead_steps]
+        started = time.perf_counter()
         first, second = self._candidates(now, future, state, exempt)
         self.last_candidate_pairs = len(first)
+        self.last_broad_s, started = time.perf_counter() - started, time.perf_counter()
         conflicts = []
         s = future.shape[1]
         if len(first):
@@ -117,6 +122,7 @@ class ConflictDetector:
                 conflicts.append(Conflict(tuple(sorted((ids[i[k]], ids[j[k]]))), first_loss[n], s * s,
                                           float(min_h[n]), float(min_v[n]), bool(current[n])))
         conflicts.sort(key=lambda c: c.aircraft)
+        self.last_narrow_s = time.perf_counter() - started
         return conflicts
 
     def _candidates(self, now: np.ndarray, future: np.ndarray, state: AirspaceState,

@@ -55,6 +55,8 @@ class CycleStats:
 
     durations_s: deque = field(default_factory=lambda: deque(maxlen=10_000))
     count: int = 0
+    overruns: int = 0  # cycles longer than the cycle period
+    skipped: int = 0  # cycles not run, live, to catch up after an overrun
 
     def add(self, seconds: float) -> None:
         self.durations_s.append(seconds)
@@ -115,8 +117,11 @@ class AlertPipeline:
 class Daemon:
     """Decode → track → predict → detect → alert, one message at a time."""
 
-    def __init__(self, cfg: Config, predictor: Predictor, sinks: list) -> None:
+    def __init__(self, cfg: Config, predictor: Predictor, sinks: list, clock=None) -> None:
+        """`clock`: for a live daemon, the receive-time clock of its source (message time is receive
+        time); a cycle that overruns its period then skips the cycles its input has passed."""
         self.cfg = cfg
+        self.clock = clock
         self.rejects = Rejects()
         self.site = geo.Site.from_reference(cfg.reference)
         self.frame = self.site.local_frame()
@@ -188,6 +193,13 @@ class Daemon:
         while time >= self.next_cycle:
             self.cycle(self.next_cycle)
             self.next_cycle += cycle_s
+            if self.clock is not None and self.cycle_stats.durations_s[-1] > cycle_s:
+                # Live and behind: the reports that came in meanwhile go to the tracks, and the
+                # next cycle is the next one due by the clock, not every one missed.
+                due = math.floor(self.clock() / cycle_s) * cycle_s
+                if due >= self.next_cycle:
+                    self.cycle_stats.skipped += int(round((due - self.next_cycle) / cycle_s))
+                    self.next_cycle = due
 
     def _new_recording(self, time: float) -> None:
         """Message time went back (a replay of concatenated recordings): end this one, start afresh."""
@@ -239,7 +251,10 @@ class Daemon:
             if key not in conflicts:
                 conflicts[key] = pipeline.detect(prediction)
             pipeline.update(now, conflicts[key], prediction)
-        self.cycle_stats.add(wallclock.perf_counter() - started)
+        duration = wallclock.perf_counter() - started
+        self.cycle_stats.add(duration)
+        if duration > self.cfg.cycle_s:
+            self.cycle_stats.overruns += 1
         return events
 
     def finish(self) -> None:
@@ -253,7 +268,8 @@ class Daemon:
         return (f"aircraft {len(self.tracks)}, "
                 f"messages/s {messages_per_s:.1f}, rejects {self.rejects.total}, "
                 f"alerts raised {self.events['raised']}, cycle p50 {self.cycle_stats.percentile_ms(50):.1f} ms "
-                f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms")
+                f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms, cycle overruns {self.cycle_stats.overruns} "
+                f"({self.cycle_stats.skipped} cycles skipped)")
 
     def summary(self) -> str:
         lines = [
@@ -264,7 +280,10 @@ class Daemon:
             + (f" ({self.tracks.fusions} fused with another source's track)" if self.tracks.fusions else ""),
             *([f"recordings: {self.recordings} (message time jumped back)"] if self.recordings > 1 else []),
             f"cycles: {self.cycle_stats.count} (p50 {self.cycle_stats.percentile_ms(50):.1f} ms, "
-            f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms), predictor {self.predictor.name}"
+            f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms"
+            + (f", {self.cycle_stats.overruns} over the {self.cfg.cycle_s:g} s period, "
+               f"{self.cycle_stats.skipped} skipped" if self.cycle_stats.overruns else "")
+            + f"), predictor {self.predictor.name}"
             + (f" (aircraft-cycles: {', '.join(f'{k} {v}' for k, v in self.predictions.most_common())})"
                if self.predictions else ""),
             f"alerts: raised {self.events['raised']}, updated {self.events['updated']}, cleared {self.events['cleared']}",
@@ -333,6 +352,8 @@ def run_live(cfg: Config, record: str | Path | None = None) -> int:
     stop = _StopFlag()
     stop.install()
     source = MultiLinkSource(cfg.connect, daemon.rejects)
+    if source.live:  # message time is receive time: an overrunning cycle skips what the clock has passed
+        daemon.clock = source.now
     log.info("listening on %s with predictor %s", ", ".join(cfg.connect), daemon.predictor.name)
     # Held while a message is handled, so that a metrics scrape reads the counters between messages.
     lock = threading.Lock()

@@ -129,6 +129,11 @@ tracking:
   # receiver's 0 m MSL for "unknown", a GNSS without a fix). Pressure altitude reads up to
   # about 220 m low on the highest-pressure days (1040 hPa), hence the margin.
   min_height_m: -300.0
+  # Aircraft tracked at once. A new aircraft beyond it takes the place of the one farthest
+  # from the reference if it is nearer, and is otherwise rejected ("track table full",
+  # counted and logged once). The default keeps a GMR-net cycle inside 1 s on two cores with
+  # every aircraft in one terminal area (benchmarks/results/scale_dense.txt).
+  max_aircraft: 500
   # Kalman filter noise (constant-velocity model, 1 sigma), tuned on TrajAir tracks with
   # benchmarks/tune_tracking.py: these maximise the likelihood of the 1 s innovations on the
   # raw tracks (NIS 1.9 of 2 horizontally, 0.8 of 1 vertically), and the process noise is

@@ -63,6 +63,10 @@ def render(daemon) -> str:
     family("alerts_active", "gauge", "Pairs with a raised alert that has not cleared.",
            [({}, len(daemon.alerts.active))])
     family("cycles_total", "counter", "Prediction cycles run.", [({}, daemon.cycle_stats.count)])
+    family("cycle_overruns_total", "counter", "Cycles that took longer than the cycle period.",
+           [({}, daemon.cycle_stats.overruns)])
+    family("cycles_skipped_total", "counter", "Cycles skipped to catch up after an overrun.",
+           [({}, daemon.cycle_stats.skipped)])
     family("cycle_duration_seconds", "gauge", "Wall time of a cycle over the last 10,000 cycles, by quantile.",
            [({"quantile": q}, daemon.cycle_stats.percentile_ms(100 * q) / 1000.0) for q in (0.5, 0.99)])
     family("message_time_seconds", "gauge", "Message time of the latest message or tick, Unix s.",

@@ -212,6 +212,10 @@ class TrackTable:
         own = track_id == obs.aircraft_id
         track = self._tracks.get(track_id)
         if track is None:
+            if len(self._tracks) >= self.tracking.max_aircraft and not self._make_room(position):
+                self.rejects.add("track table full", f"{obs.aircraft_id}: {self.tracking.max_aircraft} aircraft "
+                                                     f"tracked, all nearer the reference")
+                return False
             self._tracks[track_id] = Track(track_id, obs, self._new_filter(position, velocity))
             return True
         if not own and obs.time - track.own_time <= MAX_GAP_S:
@@ -262,14 +266,28 @@ class TrackTable:
     def prune(self, now: float) -> list[str]:
         """Drop tracks silent for more than drop_after_s; returns their ids."""
         stale = [a for a, t in self._tracks.items() if now - t.time > self.tracking.drop_after_s]
-        for aircraft_id in stale:
+        self._forget(stale)
+        return stale
+
+    def _forget(self, ids: list[str]) -> None:
+        for aircraft_id in ids:
             del self._tracks[aircraft_id]
-        if stale:
-            gone = set(stale)
+        if ids:
+            gone = set(ids)
             self._alias = {a: k for a, k in self._alias.items() if k not in gone or a in self._configured_alias}
             self._together_since = {p: t for p, t in self._together_since.items() if not gone & set(p)}
             self._apart = {p for p in self._apart if not gone & set(p)}
-        return stale
+
+    def _make_room(self, position: np.ndarray) -> bool:
+        """The table is full: drop the track farthest from the reference if `position` is nearer."""
+        ids = list(self._tracks)
+        distance = np.hypot(*np.array([self._tracks[a].kf.x[:2] for a in ids]).T)
+        farthest = int(distance.argmax())
+        if math.hypot(position[0], position[1]) >= distance[farthest]:
+            return False
+        self.rejects.add("track table full: farthest aircraft dropped", ids[farthest])
+        self._forget([ids[farthest]])
+        return True
 
     def snapshot(self, now: float) -> TrackSnapshot:
         """Every track at `now`. Also advances automatic fusion (rule 5): call once per cycle."""

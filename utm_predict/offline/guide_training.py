@@ -217,7 +217,7 @@ class GMRNetTrainingOptions:
     epochs: int = 60  # guide network (TrajAir10), at most
     trajair1_epochs: int = 20  # the 120-point TrajAir1 network; 0 skips it
     kl_weight: float = 0.03
-    channels: int = 64  # TCN channels of the first two blocks (published: 256)
+    channels: int = 256  # TCN channels of the first two blocks (as published; chosen on validation)
     latent_dim: int = 128
     hidden: int = 256
     heads: int = 16

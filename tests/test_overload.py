@@ -1,0 +1,69 @@
+"""Overload is visible and bounded: a full track table, and a live daemon whose cycles overrun."""
+
+from __future__ import annotations
+
+import numpy as np
+from pymavlink import mavutil
+
+from utm_predict import config, geo
+from utm_predict.daemon import Daemon
+from utm_predict.mavlink.tlog import encode_adsb_vehicle
+from utm_predict.metrics import render
+from utm_predict.predict.cv import ConstantVelocityPredictor
+from utm_predict.predict.registry import load_predictor
+
+T0 = 1_767_225_600.0
+PARSER = mavutil.mavlink.MAVLink(None)
+
+
+def _adsb(frame: geo.LocalFrame, icao: int, east_m: float, north_m: float, heading_deg: float = 90.0,
+          speed_ms: float = 50.0, alt_m: float = 600.0):
+    lat, lon, alt = (float(v) for v in frame.to_wgs84(np.array([east_m, north_m, alt_m])))
+    packet = encode_adsb_vehicle(icao, lat, lon, alt, heading_deg=heading_deg, speed_ms=speed_ms, climb_ms=0.0)
+    return PARSER.decode(bytearray(packet))
+
+
+def test_a_full_track_table_keeps_the_aircraft_nearest_the_reference(caplog) -> None:
+    cfg = config.load(overrides=["tracking.max_aircraft=3", "predictor=cv"])
+    daemon = Daemon(cfg, ConstantVelocityPredictor(), sinks=[])
+    frame = geo.Site.from_reference(cfg.reference).local_frame()
+    for icao, east in ((0xA00001, 1000.0), (0xA00002, 2000.0), (0xA00003, 3000.0)):
+        daemon.handle(T0, _adsb(frame, icao, east, 0.0))
+    daemon.handle(T0 + 0.1, _adsb(frame, 0xA00004, 9000.0, 0.0))  # farther than all three: turned away
+    assert sorted(t.aircraft_id for t in daemon.tracks) == ["A00001", "A00002", "A00003"]
+    assert daemon.rejects.counts["track table full"] == 1
+    daemon.handle(T0 + 0.2, _adsb(frame, 0xA00005, 0.0, 500.0))  # nearer: the farthest gives way
+    assert sorted(t.aircraft_id for t in daemon.tracks) == ["A00001", "A00002", "A00005"]
+    assert daemon.rejects.counts["track table full: farthest aircraft dropped"] == 1
+    assert sum("track table full" in r.getMessage() for r in caplog.records) == 2  # one line per reason
+    daemon.handle(T0 + 1.0, _adsb(frame, 0xA00001, 1050.0, 0.0))  # tracked aircraft keep reporting
+    assert daemon.rejects.counts["track table full"] == 1
+
+
+def test_a_live_daemon_whose_cycles_overrun_skips_to_the_clock_and_still_alerts() -> None:
+    """Cycles longer than the period (0.1 ms here, so that every real cycle overruns) and a source
+    clock 3 s ahead of the reports: the cycles in between are skipped, the reports still reach the
+    tracks, and the head-on pair is still alerted before it loses separation."""
+    cfg = config.load(overrides=["cycle_s=0.0001", "hysteresis.raise_after_s=0"])
+    clock_ahead_s = 3.0
+    latest = [T0]
+    daemon = Daemon(cfg, load_predictor("cv"), sinks=[], clock=lambda: latest[0] + clock_ahead_s)
+    frame = geo.Site.from_reference(cfg.reference).local_frame()
+    gap, speed = 4000.0, 50.0  # 1 nmi apart after (4000 - 1852) / 100 = 21.5 s
+    raised_at = None
+    for k in range(25):
+        latest[0] = T0 + k
+        for icao, sign in ((0xA1B2C3, 1.0), (0x4D2F10, -1.0)):
+            daemon.handle(latest[0], _adsb(frame, icao, sign * (-gap / 2 + speed * k), 0.0,
+                                           heading_deg=90.0 if sign > 0 else 270.0, speed_ms=speed))
+        if raised_at is None and daemon.events["raised"]:
+            raised_at = k
+    stats = daemon.cycle_stats
+    assert stats.overruns >= stats.count - 1 > 0  # all but the first, which had one aircraft and nothing to do
+    assert stats.skipped > 0 and stats.count < 25  # not one cycle per second of reports, let alone per 0.1 ms
+    assert daemon.tracks.track("A1B2C3").time == T0 + 24  # every report reached its track
+    assert raised_at is not None and raised_at < 21.5
+    assert "cycle overruns" in daemon.status_line(1.0)
+    metrics = render(daemon)
+    assert f"utm_predict_cycle_overruns_total {stats.overruns}" in metrics
+    assert "utm_predict_cycles_skipped_total" in metrics
