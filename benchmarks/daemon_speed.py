@@ -68,12 +68,13 @@ def main() -> None:
     parser.add_argument("--predictor", default="cv")
     parser.add_argument("--sizes", default="10,100,1000")
     args = parser.parse_args()
-    cfg = config.load(overrides=[f"predictor={args.predictor}"])
+    sizes = [int(s) for s in args.sizes.split(",")]
+    cfg = config.load(overrides=[f"predictor={args.predictor}", f"tracking.max_aircraft={max(sizes)}"])
     for tlog in sorted((ROOT / "replay_logs").glob("*.tlog")):
         messages, wall, recorded = replay_throughput(tlog, cfg)
         print(f"replay {tlog.name}: {messages} messages in {wall:.2f} s = {messages / wall:,.0f} messages/s, "
               f"{recorded / wall:,.0f}x real time")
-    for n in (int(s) for s in args.sizes.split(",")):
+    for n in sizes:
         d = cycle_times(n, cfg) * 1000
         print(f"cycle with {n:5d} aircraft ({args.predictor}): p50 {np.median(d):7.1f} ms, "
               f"p99 {np.percentile(d, 99):7.1f} ms, max {d.max():7.1f} ms")

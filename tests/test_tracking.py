@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -15,9 +17,10 @@ CFG = config.load()
 T0 = 1_767_225_600.0
 
 
-def _table() -> tuple[TrackTable, Rejects]:
+def _table(max_aircraft: int | None = None) -> tuple[TrackTable, Rejects]:
     rejects = Rejects()
-    return TrackTable(CFG.tracking, CFG.identity, AirspaceRules.from_config(CFG), rejects), rejects
+    tracking = CFG.tracking if max_aircraft is None else replace(CFG.tracking, max_aircraft=max_aircraft)
+    return TrackTable(tracking, CFG.identity, AirspaceRules.from_config(CFG), rejects), rejects
 
 
 def _obs(t: float, position, velocity=None, aircraft_id: str = "A1B2C3") -> Observation:
@@ -177,7 +180,7 @@ def test_on_ground_needs_both_slow_and_low() -> None:
 
 
 def test_snapshot_stacks_a_thousand_tracks() -> None:
-    table, _ = _table()
+    table, _ = _table(max_aircraft=1000)
     rng = np.random.default_rng(0)
     start = rng.uniform(-50_000, 50_000, (1000, 3))
     velocity = rng.normal(0, 40, (1000, 3))
