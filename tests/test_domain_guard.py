@@ -110,3 +110,12 @@ def test_wind_messages_set_the_wind_along_the_model_axes() -> None:
     np.testing.assert_allclose(daemon.wind, [5.0 * np.cos(b), 5.0 * np.sin(b)], atol=0.05)
     daemon.handle(1_767_225_602.0, mavlink.MAVLink_wind_message(direction=0.0, speed=float("nan"), speed_z=0.0))
     assert daemon.rejects.counts["wind_out_of_range"] == 1
+
+
+def test_aircraft_far_apart_are_separate_scenes_and_a_terminal_area_is_one() -> None:
+    from utm_predict.daemon import scenes
+
+    kbtp = np.array([[0.0, 0.0, 0.6], [5.0, 3.0, 0.7], [-4.0, -2.0, 0.5], [9.0, 6.0, 0.9]])  # a chain, 5-6 km links
+    elsewhere = kbtp + [40.0, 0.0, 0.0]
+    ids = scenes(np.vstack([kbtp, elsewhere]))
+    assert len(set(ids[:4])) == 1 and len(set(ids[4:])) == 1 and ids[0] != ids[4]

@@ -162,7 +162,8 @@ def test_fast_sampler_matches_the_mixture(tiny_gmrnet):
     own = torch.as_tensor(x[:, 33:].reshape(3, 2, -1), dtype=torch.float32)
     full = np.concatenate([np.repeat(x[:3, :33], 2, axis=0), x[:, 33:]], axis=1)
     expected = np.exp(c.log_posterior(full))
-    np.testing.assert_allclose(tiny_gmrnet.fast.posterior(shared, own).reshape(6, -1).numpy(), expected, atol=1e-4)
+    # float32, with the guide's distance expanded into one product: component probabilities within 1e-3.
+    np.testing.assert_allclose(tiny_gmrnet.fast.posterior(shared, own).reshape(6, -1).numpy(), expected, atol=1e-3)
     # without noise, a draw lies on the regression line of the component its uniform picks
     u = np.array([0.1, 0.4, 0.6, 0.9, 0.3, 0.7])
     y = tiny_gmrnet.fast.sample_one(shared, own, torch.as_tensor(u, dtype=torch.float32).reshape(3, 2),

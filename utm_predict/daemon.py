@@ -18,6 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from utm_predict import geo
 from utm_predict.airspace import AirspaceRules, AirspaceState
@@ -44,6 +47,9 @@ WIND_MESSAGES = ("WIND", "WIND_COV")
 # A reference point farther than this from the site a model was trained at is another
 # airfield: the model says nothing about its traffic.
 MODEL_SITE_TOLERANCE_M = 5000.0
+# Aircraft this close (horizontally) are neighbours in the model's scene; TrajAir's scenes are
+# one terminal area, under 12 km across.
+SCENE_LINK_KM = 12.0
 # A forward jump in message time longer than this skips the missed cycles
 # instead of running each one on stale tracks.
 MAX_CATCH_UP_CYCLES = 5
@@ -66,6 +72,19 @@ class CycleStats:
         if not self.durations_s:
             return float("nan")
         return float(np.percentile(np.fromiter(self.durations_s, float), q) * 1000.0)
+
+
+def scenes(now_km: np.ndarray) -> np.ndarray:
+    """(A,) scene ids: aircraft linked by chains of neighbours within SCENE_LINK_KM share one.
+
+    A model's scene is the traffic flying together (TrajAir: everything in one terminal area);
+    aircraft at two airfields far apart are two scenes, and never attend to each other.
+    """
+    if len(now_km) < 2:
+        return np.zeros(len(now_km), dtype=np.int64)
+    pairs = cKDTree(now_km[:, :2]).query_pairs(SCENE_LINK_KM, output_type="ndarray")
+    links = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(now_km),) * 2)
+    return connected_components(links, directed=False)[1].astype(np.int64)
 
 
 def wind_along_model_axes(from_deg: float, speed_ms: float, frame_map: geo.FrameMap) -> np.ndarray:
@@ -233,7 +252,7 @@ class Daemon:
             return None
         past_km = self.frame_map.to_model(snapshot.positions)
         wind = np.broadcast_to(self.wind, (len(snapshot.ids), past_km.shape[1], 2))
-        batch = PastBatch(past_km, np.ascontiguousarray(wind), np.zeros(len(snapshot.ids), dtype=np.int64))
+        batch = PastBatch(past_km, np.ascontiguousarray(wind), scenes(past_km[:, -1]))
         samples_km, used = self.predictor.predict(batch, snapshot.complete, snapshot.classes, self.n_samples,
                                                   self.rng)
         self.predictions.update(used)

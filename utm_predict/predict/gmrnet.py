@@ -95,7 +95,15 @@ class FastConditional:
         # never subtracts two large whitened values.
         self.centre = _tensor(centre)
         self.shared_whitener = _tensor(w[:, :, :p].reshape(k * dx, p).T.copy())  # (p, K·dx)
-        self.own_whitener = _tensor(w[:, p:, p:].reshape(k * self.dg, self.dg).T.copy())  # (dg, K·dg)
+        own_block = w[:, p:, p:]  # (K, dg, dg): whitened own part = own_block @ own
+        # ||own_block @ own||² as one product: the pairwise products own_i own_j (i <= j) against
+        # each component's Gram matrix own_blockᵀ own_block, off-diagonal terms counted twice.
+        gram = np.einsum("kai,kaj->kij", own_block, own_block)
+        upper = np.triu_indices(self.dg)
+        twice = np.where(upper[0] == upper[1], 1.0, 2.0)
+        self.quadratic = _tensor((gram[:, upper[0], upper[1]] * twice).T.copy())  # (dg(dg+1)/2, K)
+        self.upper = tuple(torch.from_numpy(u) for u in upper)
+        self.own_block_t = _tensor(own_block.transpose(0, 2, 1).copy())  # (K, dg, dg)
         self.whitened_mean = _tensor(conditional.whitened_mean - w @ centre)  # (K, dx)
         self.log_norm = torch.as_tensor(conditional.log_norm, dtype=torch.float32)
         self.shared_regression = _tensor(conditional.regression[:, :, :p].reshape(-1, p).T.copy())  # (p, K·dy)
@@ -113,10 +121,14 @@ class FastConditional:
         a, s = own.shape[:2]
         white_shared = (shared @ self.shared_whitener).view(a, self.k, -1) - self.whitened_mean
         past_only = (white_shared[:, :, :self.p] ** 2).sum(-1)  # (A, K)
-        white_own = (own.reshape(a * s, self.dg) @ self.own_whitener).view(a, s, self.k, self.dg)
-        white_own = white_own + white_shared[:, None, :, self.p:]
-        log_joint = self.log_norm - 0.5 * (past_only[:, None] + (white_own ** 2).sum(-1))
-        return torch.softmax(log_joint, dim=-1)
+        # ||B own + c||² = ownᵀ BᵀB own + 2 ownᵀ Bᵀ c + ||c||², per component, without the
+        # (A, S, K, dg) whitened tensor: the quadratic term is one product of pairwise features.
+        c = white_shared[:, :, self.p:]  # (A, K, dg)
+        pairs = own[..., self.upper[0]] * own[..., self.upper[1]]  # (A, S, dg(dg+1)/2)
+        quadratic = pairs @ self.quadratic  # (A, S, K)
+        cross = own @ torch.einsum("kij,akj->aik", self.own_block_t, c)  # (A, S, K)
+        distance = past_only[:, None] + quadratic + 2.0 * cross + (c ** 2).sum(-1)[:, None]
+        return torch.softmax(self.log_norm - 0.5 * distance, dim=-1)
 
     def sample_one(self, shared: torch.Tensor, own: torch.Tensor, uniform: torch.Tensor,
                    noise: torch.Tensor) -> torch.Tensor:
