@@ -241,3 +241,15 @@ def test_the_pruned_narrow_phase_equals_the_brute_force_one_on_dense_scenes(seed
     brute = BruteForceDetector(rules, 120).detect(ids, now, samples, state)
     assert len(brute) > 20
     assert pruned == brute
+
+
+def test_a_pair_losing_separation_now_and_never_again_is_a_current_conflict_alike_in_both_phases() -> None:
+    from tests.brute_force_narrow import BruteForceDetector
+
+    now = np.array([[0.0, 0.0, 500.0], [50.0, 0.0, 500.0]])
+    velocity = np.array([[-400.0, 0.0, 0.0], [400.0, 0.0, 0.0]])  # 850 m apart a second later
+    samples = _predict(now, velocity)
+    rules = _detector().rules
+    pruned = ConflictDetector(rules, LOOKAHEAD).detect(["A", "B"], now, samples, _state(2))
+    assert [c.current_los for c in pruned] == [True]
+    assert pruned == BruteForceDetector(rules, LOOKAHEAD).detect(["A", "B"], now, samples, _state(2))

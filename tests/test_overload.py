@@ -8,7 +8,7 @@ from pymavlink import mavutil
 from utm_predict import config, geo
 from utm_predict.daemon import Daemon
 from utm_predict.mavlink.tlog import encode_adsb_vehicle
-from utm_predict.metrics import render
+from utm_predict.web import render_metrics as render
 from utm_predict.predict.cv import ConstantVelocityPredictor
 from utm_predict.predict.registry import load_predictor
 
@@ -65,5 +65,5 @@ def test_a_live_daemon_whose_cycles_overrun_skips_to_the_clock_and_still_alerts(
     assert raised_at is not None and raised_at < 21.5
     assert "cycle overruns" in daemon.status_line(1.0)
     metrics = render(daemon)
-    assert f"utm_predict_cycle_overruns_total {stats.overruns}" in metrics
+    assert f"utm_predict_cycle_overruns_total {float(stats.overruns)}" in metrics
     assert "utm_predict_cycles_skipped_total" in metrics

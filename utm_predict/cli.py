@@ -31,6 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metrics-port", type=int, metavar="PORT",
                    help="serve Prometheus metrics at http://127.0.0.1:PORT/metrics "
                         "(config: metrics.port, metrics.bind)")
+    p.add_argument("--web-port", type=int, metavar="PORT",
+                   help="serve the live traffic page at http://127.0.0.1:PORT/ (config: web.port, web.bind)")
     p.add_argument("--record", metavar="DIR",
                    help="also write every message received to hourly .tlog files in DIR (for replay and train --tlogs)")
 
@@ -38,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("tlog", metavar="FILE.tlog")
     _config_args(p)
     p.add_argument("--realtime", action="store_true", help="pace the replay at the recorded rate")
+    p.add_argument("--speed", type=float, default=1.0, help="with --realtime: pace multiplier (default 1)")
+    p.add_argument("--web-port", type=int, metavar="PORT",
+                   help="serve the live traffic page at http://127.0.0.1:PORT/ (config: web.port, web.bind)")
 
     p = sub.add_parser("score-alerts", help="detection rate, lead time and false alerts of an alerts file "
                                             "against the positions recorded in a .tlog")
@@ -102,6 +107,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--option", dest="options", action="append", default=[], metavar="KEY=VALUE",
                    help="a fit setting, e.g. --option components=30 (repeatable)")
 
+    p = sub.add_parser("plot", help="draw one encounter of a recording: tracks, predicted samples, separation")
+    p.add_argument("tlog", metavar="FILE.tlog")
+    p.add_argument("--pair", required=True, metavar="A,B", help="the two aircraft ids, e.g. A18148,AC4208")
+    p.add_argument("--at", type=float, metavar="TIME",
+                   help="draw the samples predicted at this message time (default: the pair's first alert)")
+    p.add_argument("--out", required=True, metavar="FILE.png")
+    p.add_argument("--config", metavar="FILE", help="YAML file laid over the packaged defaults")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key (repeatable)")
+
     p = sub.add_parser("model-info", help="where a model was trained, where it may be trusted, and on what")
     p.add_argument("--checkpoint", metavar="PATH", help="a checkpoint file (default: the shipped models)")
     return parser
@@ -109,8 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _configure(args: argparse.Namespace) -> config_module.Config:
     strings = {key: getattr(args, key) for key in ("alerts", "connect") if getattr(args, key, None)}
-    if getattr(args, "metrics_port", None) is not None:
-        strings["metrics.port"] = args.metrics_port
+    for option, key in (("metrics_port", "metrics.port"), ("web_port", "web.port")):
+        if getattr(args, option, None) is not None:
+            strings[key] = getattr(args, option)
     cfg = config_module.load(args.config, args.overrides, strings)
     logging.getLogger().setLevel(cfg.log_level)
     return cfg
@@ -136,7 +152,7 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         if args.command == "run":
             return daemon.run_live(cfg, record=args.record)
-        return daemon.run_replay(cfg, args.tlog, realtime=args.realtime)
+        return daemon.run_replay(cfg, args.tlog, realtime=args.realtime, speed=args.speed)
     if args.command == "score-alerts":
         from utm_predict.offline import alert_quality
 
@@ -180,6 +196,15 @@ def _dispatch(args: argparse.Namespace) -> int:
                 raise ValueError("--config and --set go with --tlogs: TrajAir's site is KBTP")
             training.train(args.predictor, args.data, args.subsets.split(","), args.out, split=args.split,
                            stride=args.stride, seed=args.seed, options=options, init_from=args.init_from)
+        return 0
+    if args.command == "plot":
+        from utm_predict.offline import encounter_plot
+
+        pair = tuple(a.strip() for a in args.pair.split(","))
+        if len(pair) != 2 or not all(pair):
+            raise ValueError(f"--pair takes two aircraft ids, e.g. A18148,AC4208; got {args.pair!r}")
+        cfg = config_module.load(args.config, args.overrides)
+        print(encounter_plot.plot(cfg, args.tlog, pair, args.out, at=args.at))
         return 0
     if args.command == "model-info":
         from utm_predict.predict import checkpoint

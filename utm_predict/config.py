@@ -99,6 +99,12 @@ class Metrics:
 
 
 @dataclass(frozen=True)
+class Web:
+    port: int | None  # None: no live page
+    bind: str
+
+
+@dataclass(frozen=True)
 class Config:
     reference: Reference
     connect: tuple[str, ...]
@@ -120,6 +126,7 @@ class Config:
     log_level: str
     collision_output: CollisionOutput
     metrics: Metrics
+    web: Web
 
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
@@ -300,10 +307,11 @@ def from_mapping(m: dict[str, Any]) -> Config:
         ))
     lookahead = _number(m["lookahead_s"], "lookahead_s", 0.0, 120.0, low_open=True)
     h, g, t, w = m["hysteresis"], m["ground"], m["tracking"], m["wind"]
-    c, mx = m["collision_output"], m["metrics"]
-    if mx["port"] is not None and (isinstance(mx["port"], bool) or not isinstance(mx["port"], int)
-                                   or not 1 <= mx["port"] <= 65535):
-        raise ConfigError(f"config key 'metrics.port' must be null or a TCP port 1-65535, got {mx['port']!r}")
+    c, mx, web = m["collision_output"], m["metrics"], m["web"]
+    for key, section in (("metrics.port", mx), ("web.port", web)):
+        port = section["port"]
+        if port is not None and (isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535):
+            raise ConfigError(f"config key {key!r} must be null or a TCP port 1-65535, got {port!r}")
     return Config(
         reference=Reference(
             _number(ref["lat"], "reference.lat", -90.0, 90.0),
@@ -352,4 +360,5 @@ def from_mapping(m: dict[str, Any]) -> Config:
             None if c["connect"] is None else _string(c["connect"], "collision_output.connect"),
         ),
         metrics=Metrics(mx["port"], _string(mx["bind"], "metrics.bind")),
+        web=Web(web["port"], _string(web["bind"], "web.bind")),
     )

@@ -233,11 +233,13 @@ def _closest(chunked, i, j, items, losing, best, h_sep2, v_sep2):
         row, second = np.nonzero(severity == best[position[q]][:, None])
         flat = (ka[row] * s + kb[row]) * seconds + c[row] * CHUNK_S + second
         found.append((position[q[row]], flat, h2[row, second], v2[row, second]))
+    h2_min, v2_min = np.full(len(losing), np.inf), np.full(len(losing), np.inf)
+    if not found:  # every losing pair is losing separation now, and none of its samples later
+        return h2_min, v2_min
     where, flat, h2, v2 = (np.concatenate(x) for x in zip(*found))
     order = np.full(len(losing), np.iinfo(np.int64).max)
     np.minimum.at(order, where, flat)
     chosen = flat == order[where]
-    h2_min, v2_min = np.full(len(losing), np.inf), np.full(len(losing), np.inf)
     h2_min[where[chosen]], v2_min[where[chosen]] = h2[chosen], v2[chosen]
     return h2_min, v2_min
 

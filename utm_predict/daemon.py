@@ -32,7 +32,7 @@ from utm_predict.mavlink.decode import Decoder
 from utm_predict.mavlink.record import TlogRecorder
 from utm_predict.mavlink.source import MultiLinkSource, open_source
 from utm_predict.mavlink.tlog import MAX_BACKSTEP_S
-from utm_predict.metrics import MetricsServer
+from utm_predict.web import WebServer
 from utm_predict.predict.base import PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
 from utm_predict.predict.domain import GuardedPredictor
@@ -99,6 +99,7 @@ class CyclePrediction:
 
     ids: list[str]
     positions_m: np.ndarray  # (N, 3) ENU now
+    past_m: np.ndarray  # (N, 11, 3) ENU, the last 11 s of each track at 1 Hz
     samples_m: np.ndarray  # (N, S, 120, 3) ENU at t+1 … t+120 s
     airspace: AirspaceState  # who is on the ground, who is manned
     pending: np.ndarray  # (P, 2) index pairs that may be one aircraft: never compared
@@ -164,6 +165,8 @@ class Daemon:
         self.cycle_stats = CycleStats()
         self.predictions = Counter()  # aircraft-cycles predicted, by predictor
         self.recordings = 1  # a replay's message time jumping back starts another
+        # Called after every cycle with (message time, its CyclePrediction or None): the live page.
+        self.cycle_listeners: list = []
 
     def _usable(self, predictor: Predictor):
         """The predictor and its card, or constant velocity where the model was trained at another site."""
@@ -256,7 +259,8 @@ class Daemon:
         samples_km, used = self.predictor.predict(batch, snapshot.complete, snapshot.classes, self.n_samples,
                                                   self.rng)
         self.predictions.update(used)
-        return CyclePrediction(snapshot.ids, snapshot.positions[:, -1], self.frame_map.to_enu(samples_km),
+        return CyclePrediction(snapshot.ids, snapshot.positions[:, -1], snapshot.positions,
+                               self.frame_map.to_enu(samples_km),
                                snapshot.airspace, snapshot.pending, dict(zip(snapshot.ids, used)),
                                {a: c.value for a, c in zip(snapshot.ids, snapshot.classes)})
 
@@ -274,6 +278,8 @@ class Daemon:
         self.cycle_stats.add(duration)
         if duration > self.cfg.cycle_s:
             self.cycle_stats.overruns += 1
+        for listener in self.cycle_listeners:
+            listener(now, prediction)
         return events
 
     def finish(self) -> None:
@@ -337,13 +343,37 @@ class _StopFlag:
             signal.signal(sig, lambda *_: self.event.set())
 
 
-def run_replay(cfg: Config, tlog_path: str, realtime: bool = False) -> int:
+def open_servers(daemon: Daemon, lock: threading.Lock) -> list[WebServer]:
+    """The live page (with /metrics beside it) and the metrics endpoint the config asks for."""
+    cfg, servers = daemon.cfg, []
+    try:
+        if cfg.web.port is not None:
+            servers.append(WebServer(daemon, lock, cfg.web.bind, cfg.web.port))
+        if cfg.metrics.port is not None and (cfg.metrics.port, cfg.metrics.bind) != (cfg.web.port, cfg.web.bind):
+            servers.append(WebServer(daemon, lock, cfg.metrics.bind, cfg.metrics.port, page=False))
+    except ValueError:
+        close_servers(servers)
+        raise
+    return servers
+
+
+def close_servers(servers: list[WebServer]) -> None:
+    for server in servers:
+        server.close()
+
+
+def run_replay(cfg: Config, tlog_path: str, realtime: bool = False, speed: float = 1.0) -> int:
+    """Replay a tlog on its message time; `realtime`: at the recorded pace times `speed`."""
     if not Path(tlog_path).is_file():
         raise FileNotFoundError(f"tlog not found: {tlog_path}")
+    if not speed > 0:
+        raise ValueError(f"--speed must be positive, got {speed}")
     daemon = build(cfg)
     stop = _StopFlag()
     stop.install()
     source = open_source(tlog_path, daemon.rejects)
+    lock = threading.Lock()  # the page and /metrics read between messages
+    servers = open_servers(daemon, lock)
     first_msg_time = first_wall = None
     try:
         add_collision_output(daemon, source)
@@ -353,13 +383,16 @@ def run_replay(cfg: Config, tlog_path: str, realtime: bool = False) -> int:
             if realtime:
                 if first_msg_time is None:
                     first_msg_time, first_wall = time, wallclock.monotonic()
-                delay = (time - first_msg_time) - (wallclock.monotonic() - first_wall)
+                delay = (time - first_msg_time) / speed - (wallclock.monotonic() - first_wall)
                 if delay > 0:
                     stop.event.wait(delay)
-            daemon.handle(time, msg)
+            with lock:
+                daemon.handle(time, msg)
     finally:
         source.close()
-        daemon.finish()
+        with lock:
+            daemon.finish()
+        close_servers(servers)
     print(f"replay of {tlog_path}\n{daemon.summary()}", file=sys.stderr if cfg.alerts == "-" else sys.stdout)
     return 0
 
@@ -374,15 +407,14 @@ def run_live(cfg: Config, record: str | Path | None = None) -> int:
     if source.live:  # message time is receive time: an overrunning cycle skips what the clock has passed
         daemon.clock = source.now
     log.info("listening on %s with predictor %s", ", ".join(cfg.connect), daemon.predictor.name)
-    # Held while a message is handled, so that a metrics scrape reads the counters between messages.
+    # Held while a message is handled, so that the page and /metrics read between messages.
     lock = threading.Lock()
-    metrics = None
+    servers: list[WebServer] = []
     last_status = wallclock.monotonic()
     messages_at_status = 0
     try:
         add_collision_output(daemon, source)
-        if cfg.metrics.port is not None:
-            metrics = MetricsServer(daemon, lock, cfg.metrics.bind, cfg.metrics.port)
+        servers = open_servers(daemon, lock)
         for time, msg, link in source:
             if stop.event.is_set():
                 break
@@ -396,8 +428,7 @@ def run_live(cfg: Config, record: str | Path | None = None) -> int:
                 log.info("status: %s", daemon.status_line((total - messages_at_status) / elapsed))
                 last_status, messages_at_status = wallclock.monotonic(), total
     finally:
-        if metrics is not None:
-            metrics.close()
+        close_servers(servers)
         source.close()
         daemon.finish()
         if recorder is not None:

@@ -169,3 +169,10 @@ collision_output:
 metrics:
   port: null              # null: no endpoint
   bind: "127.0.0.1"       # address to listen on; 0.0.0.0 exposes it to the network
+
+# The live traffic page (`run` / `replay --realtime` with --web-port): the aircraft, their
+# predicted samples and the alerts, updated every cycle at http://BIND:PORT/ (with /metrics
+# beside it). The page needs nothing from the internet.
+web:
+  port: null              # null: no page
+  bind: "127.0.0.1"       # address to listen on; 0.0.0.0 exposes it to the network

@@ -66,6 +66,8 @@ class Checkpoint:
                                            if windows is not None else ""),
             *([f"init from   {data['init_from']}"] if data.get("init_from") else []),
             f"settings    {', '.join(f'{k}={v}' for k, v in self.settings.items() if not isinstance(v, dict))}",
+            *([f"network     TCN {'/'.join(map(str, self.settings['guide_config']['tcn_channels']))}, latent "
+               f"{self.settings['guide_config']['latent_dim']}"] if "guide_config" in self.settings else []),
             f"seed        {self.seed}",
         ]
         return "\n".join(lines)

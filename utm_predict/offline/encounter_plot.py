@@ -1,0 +1,135 @@
+"""`utm-predict plot`: one encounter of a recording, as the daemon saw it.
+
+The tlog is replayed through the daemon (the config's predictor and rules).
+Every cycle the two aircraft's positions are kept, and their predicted samples
+at the cycle drawn: by default the one that raised the pair's first alert,
+else the cycle of their closest approach. The figure has the plan view (both
+tracks, the samples fading with time ahead, the positions at that cycle) and
+a timeline of horizontal and vertical separation against the pair's minima
+with the alert events marked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from utm_predict.config import Config
+from utm_predict.daemon import Daemon
+from utm_predict.mavlink.source import open_source
+from utm_predict.predict.registry import load_predictor
+
+
+@dataclass
+class _Encounter:
+    pair: tuple[str, str]
+    times: list[float] = field(default_factory=list)
+    positions: list[np.ndarray] = field(default_factory=list)  # (2, 3) ENU m per cycle with both
+    samples: list[np.ndarray] = field(default_factory=list)  # (2, S, 120, 3) per cycle with both
+    events: list = field(default_factory=list)
+
+    def __call__(self, now: float, prediction) -> None:
+        if prediction is None or not set(self.pair) <= set(prediction.ids):
+            return
+        index = [prediction.ids.index(a) for a in self.pair]
+        self.times.append(now)
+        self.positions.append(prediction.positions_m[index])
+        self.samples.append(prediction.samples_m[index])
+
+    # An alert sink of the pair's events.
+    def emit(self, event) -> None:
+        if tuple(event.aircraft) == self.pair:
+            self.events.append(event)
+
+    def close(self) -> None:
+        pass
+
+
+def record(cfg: Config, tlog: str | Path, pair: tuple[str, str]) -> _Encounter:
+    if not Path(tlog).is_file():
+        raise FileNotFoundError(f"tlog not found: {tlog}")
+    encounter = _Encounter(tuple(sorted(pair)))
+    daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[encounter])
+    daemon.cycle_listeners.append(encounter)
+    with open_source(str(tlog), daemon.rejects) as source:
+        for time, msg in source:
+            daemon.handle(time, msg)
+    daemon.finish()
+    if not encounter.times:
+        raise ValueError(f"{tlog}: {pair[0]} and {pair[1]} were never tracked at the same time")
+    return encounter
+
+
+def plot(cfg: Config, tlog: str | Path, pair: tuple[str, str], out: str | Path, at: float | None = None) -> str:
+    """Draw the encounter to `out`; returns a line saying which cycle's samples are drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    e = record(cfg, tlog, pair)
+    times = np.array(e.times)
+    positions = np.stack(e.positions)  # (C, 2, 3)
+    gap = positions[:, 0] - positions[:, 1]
+    horizontal, vertical = np.hypot(gap[:, 0], gap[:, 1]), np.abs(gap[:, 2])
+    raised = [ev for ev in e.events if ev.event == "raised"]
+    if at is not None:
+        chosen, why = int(np.clip(np.searchsorted(times, at, side="right") - 1, 0, len(times) - 1)), "chosen"
+    elif raised:
+        chosen, why = int(np.searchsorted(times, raised[0].time)), "first alert"
+    else:
+        chosen, why = int(np.argmin(horizontal)), "closest approach (no alert)"
+    chosen = min(chosen, len(times) - 1)
+    separation = cfg.separation  # the manned minima; a pair of UAS is held to separation_uas
+    if e.events and all(c == "uav" for c in e.events[0].classes):
+        separation = cfg.separation_uas
+
+    fig, (plan, timeline) = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1, 1.3]})
+    colours = ("tab:blue", "tab:orange")
+    samples = e.samples[chosen]  # (2, S, 120, 3)
+    for k, aircraft in enumerate(e.pair):
+        plan.plot(positions[:, k, 0], positions[:, k, 1], color=colours[k], lw=1.5, label=aircraft)
+        for sample in samples[k]:
+            plan.scatter(sample[::5, 0], sample[::5, 1], s=4, color=colours[k],
+                         alpha=np.linspace(0.8, 0.1, len(sample[::5])))
+        plan.plot(*positions[chosen, k, :2], "o", color=colours[k], ms=7, mec="black")
+    plan.set_aspect("equal")
+    plan.set_xlabel("east of the reference, m")
+    plan.set_ylabel("north, m")
+    plan.set_title(f"tracks, and the samples predicted at {_clock(times[chosen])} ({why})")
+    plan.legend(loc="best")
+
+    elapsed = times - times[0]
+    timeline.plot(elapsed, horizontal, color="tab:purple", label="horizontal separation")
+    timeline.axhline(separation.horizontal_m, color="tab:purple", ls="--", lw=1,
+                     label=f"horizontal minimum {separation.horizontal_m:.0f} m")
+    vertical_axis = timeline.twinx()
+    vertical_axis.plot(elapsed, vertical, color="tab:green", label="vertical separation")
+    vertical_axis.axhline(separation.vertical_m, color="tab:green", ls="--", lw=1,
+                          label=f"vertical minimum {separation.vertical_m:.0f} m")
+    for ev in e.events:
+        timeline.axvline(ev.time - times[0], color={"raised": "red", "updated": "orange"}.get(ev.event, "grey"),
+                         lw=1)
+        timeline.annotate(f"{ev.event} ({ev.level})", (ev.time - times[0], timeline.get_ylim()[1]),
+                          rotation=90, va="top", ha="right", fontsize=8)
+    timeline.axvline(elapsed[chosen], color="black", ls=":", lw=1)
+    timeline.set_xlabel(f"seconds after {_clock(times[0])}")
+    timeline.set_ylabel("horizontal separation, m")
+    vertical_axis.set_ylabel("vertical separation, m")
+    timeline.set_title(f"{e.pair[0]} – {e.pair[1]}: separation and alert events ({cfg.predictor})")
+    lines = timeline.get_legend_handles_labels()
+    more = vertical_axis.get_legend_handles_labels()
+    timeline.legend(lines[0] + more[0], lines[1] + more[1], loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return (f"{out}: {e.pair[0]}–{e.pair[1]}, {len(times)} cycles, {len(e.events)} alert events, "
+            f"samples of the cycle at {_clock(times[chosen])} ({why}); closest {horizontal.min():.0f} m horizontally")
+
+
+def _clock(time: float) -> str:
+    import datetime
+
+    return datetime.datetime.fromtimestamp(time, datetime.timezone.utc).strftime("%H:%M:%SZ")
