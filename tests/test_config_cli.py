@@ -20,7 +20,7 @@ def test_defaults_load_and_are_the_documented_ones() -> None:
     assert cfg.separation.horizontal_m == pytest.approx(609.6)
     assert cfg.separation.vertical_m == pytest.approx(76.2)
     assert cfg.lookahead_s == 120
-    assert cfg.connect == ("udpin:0.0.0.0:14550",)
+    assert cfg.connect == ("udpin:127.0.0.1:14550",)
 
 
 def test_file_and_set_overrides_layer_in_order(tmp_path: Path) -> None:

@@ -104,6 +104,11 @@ class JsonlSink:
         self._file.write(event.to_json() + "\n")
         self._file.flush()  # a crash must not lose an alert already reported
 
+    def notice(self, record: dict) -> None:
+        """A line that is not an alert (an identity conflict), flushed like one."""
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+
     def close(self) -> None:
         if self._file is sys.stdout:
             self._file.flush()

@@ -104,6 +104,16 @@ class Web:
     bind: str
 
 
+SOURCES = ("adsb", "own_uav", "remote_id")
+
+
+@dataclass(frozen=True)
+class Link:
+    """What one input link (by its connection string) may carry."""
+
+    sources: frozenset[str]
+
+
 @dataclass(frozen=True)
 class Config:
     reference: Reference
@@ -127,6 +137,7 @@ class Config:
     collision_output: CollisionOutput
     metrics: Metrics
     web: Web
+    links: dict[str, Link]  # by connection string; a link not listed may carry every source
 
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
@@ -183,7 +194,10 @@ def _merge(base: dict, update: dict, prefix: str) -> None:
         if isinstance(base[key], dict):
             if not isinstance(value, dict):
                 raise ConfigError(f"config key {dotted!r} must be a mapping")
-            _merge(base[key], value, dotted + ".")
+            if base[key]:
+                _merge(base[key], value, dotted + ".")
+            else:  # an empty default is a free-form mapping (e.g. `links`), checked in from_mapping
+                base[key] = copy.deepcopy(value)
         else:
             base[key] = copy.deepcopy(value)
 
@@ -245,6 +259,22 @@ def _connections(value: Any) -> tuple[str, ...]:
         raise ConfigError(f"config key 'connect' must be a connection string or a non-empty list of them, "
                           f"got {value!r}")
     return tuple(_string(v, f"connect[{i}]") for i, v in enumerate(value))
+
+
+def _links(value: Any) -> dict[str, Link]:
+    if not isinstance(value, dict):
+        raise ConfigError(f"config key 'links' must map connection strings to their settings, got {value!r}")
+    links = {}
+    for url, settings in value.items():
+        key = f"links[{url!r}]"
+        if not isinstance(settings, dict) or set(settings) - {"sources"}:
+            raise ConfigError(f"config key {key} must be a mapping with sources, got {settings!r}")
+        sources = settings.get("sources", list(SOURCES))
+        if not isinstance(sources, list) or not sources or set(sources) - set(SOURCES):
+            raise ConfigError(f"config key {key}.sources must be a non-empty list of {', '.join(SOURCES)}, "
+                              f"got {sources!r}")
+        links[_string(url, key)] = Link(frozenset(sources))
+    return links
 
 
 def _identity(m: dict[str, Any]) -> Identity:
@@ -361,4 +391,5 @@ def from_mapping(m: dict[str, Any]) -> Config:
         ),
         metrics=Metrics(mx["port"], _string(mx["bind"], "metrics.bind")),
         web=Web(web["port"], _string(web["bind"], "web.bind")),
+        links=_links(m["links"]),
     )

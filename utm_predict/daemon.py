@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from utm_predict import geo
 from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.alerts import AlertEvent, AlertManager, JsonlSink, LogSink
-from utm_predict.config import Config
+from utm_predict.config import SOURCES, Config
 from utm_predict.conflict import Conflict, ConflictDetector
 from utm_predict.mavlink import collision
 from utm_predict.mavlink.decode import Decoder
@@ -167,6 +167,8 @@ class Daemon:
         self.recordings = 1  # a replay's message time jumping back starts another
         # Called after every cycle with (message time, its CyclePrediction or None): the live page.
         self.cycle_listeners: list = []
+        # Per input link (live only): the sources (adsb, own_uav, remote_id) it may report; none set, any.
+        self.link_sources: list[frozenset[str]] = []
 
     def _usable(self, predictor: Predictor):
         """The predictor and its card, or constant velocity where the model was trained at another site."""
@@ -197,8 +199,25 @@ class Daemon:
                 self.wind = self.frame_map.velocity_to_model(wind)
             return
         obs = self.decoder.decode(msg, time, link)
-        if obs is not None and self.tracks.update(obs):
+        if obs is None:
+            return
+        if link is not None and link < len(self.link_sources) and obs.source not in self.link_sources[link]:
+            self.rejects.add("source not allowed on link", f"{obs.source} report of {obs.aircraft_id} on link {link}")
+            return
+        if self.tracks.update(obs):
             self.aircraft_seen.add(self.tracks.track_id(obs.aircraft_id))
+        if self.tracks.identity_conflicts:
+            self._report_identity_conflicts()
+
+    def _report_identity_conflicts(self) -> None:
+        """Each new identity-conflict episode to the alerts file (the tracker logged it)."""
+        for time, aircraft_id, twin_id, apart_m in self.tracks.identity_conflicts:
+            record = {"time": time, "event": "identity_conflict", "aircraft": [aircraft_id, twin_id],
+                      "apart_m": round(apart_m, 1)}
+            for sink in self.alerts.sinks:
+                if hasattr(sink, "notice"):
+                    sink.notice(record)
+        self.tracks.identity_conflicts.clear()
 
     def advance(self, time: float) -> None:
         """Run every cycle due at or before `time`, before a message of `time` is applied."""
@@ -343,6 +362,11 @@ class _StopFlag:
             signal.signal(sig, lambda *_: self.event.set())
 
 
+def _listens_on_every_interface(url: str) -> bool:
+    kind, _, rest = url.partition(":")
+    return kind in ("udpin", "udp", "tcpin") and rest.rsplit(":", 1)[0] in ("0.0.0.0", "::", "")
+
+
 def open_servers(daemon: Daemon, lock: threading.Lock) -> list[WebServer]:
     """The live page (with /metrics beside it) and the metrics endpoint the config asks for."""
     cfg, servers = daemon.cfg, []
@@ -406,6 +430,11 @@ def run_live(cfg: Config, record: str | Path | None = None) -> int:
     source = MultiLinkSource(cfg.connect, daemon.rejects)
     if source.live:  # message time is receive time: an overrunning cycle skips what the clock has passed
         daemon.clock = source.now
+    daemon.link_sources = [cfg.links[url].sources if url in cfg.links else frozenset(SOURCES) for url in cfg.connect]
+    for url in cfg.connect:
+        if _listens_on_every_interface(url):
+            log.warning("listening on every network interface (%s): anyone who can reach that port can send "
+                        "traffic reports; prefer a loopback address behind a MAVLink router, or firewall it", url)
     log.info("listening on %s with predictor %s", ", ".join(cfg.connect), daemon.predictor.name)
     # Held while a message is handled, so that the page and /metrics read between messages.
     lock = threading.Lock()

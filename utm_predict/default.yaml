@@ -20,7 +20,21 @@ reference:
 # (udpin:HOST:PORT, udpout:..., tcp:HOST:PORT, /dev/ttyUSB0,57600, file.tlog), or a list of
 # them: several links are merged on arrival time. A UAV's system id names it only on its own
 # link: on the second and later links of the list it is "sys<id>@<link number>".
-connect: "udpin:0.0.0.0:14550"
+# The default listens on the loopback only: a MAVLink router (mavlink-router, MAVProxy) on this
+# machine forwards to it. Anyone who can reach a port can send reports to it, so listening on
+# every interface (udpin:0.0.0.0:14550) is a choice to make on purpose, behind a firewall; the
+# log warns at start when a link does.
+connect: "udpin:127.0.0.1:14550"
+
+# What each input link may carry, by its connection string as written in `connect`:
+# `sources`, the kinds of report it may bring (adsb: ADSB_VEHICLE; own_uav:
+# GLOBAL_POSITION_INT; remote_id: OPEN_DRONE_ID). A report of another kind arriving on it is
+# rejected, counted as "source not allowed on link". A link not listed may carry any.
+# Example: an ADS-B receiver that must not speak for UAVs, and the ground station's link:
+#   links:
+#     "udpin:127.0.0.1:14550": {sources: [adsb]}
+#     "udpin:127.0.0.1:14551": {sources: [own_uav, remote_id]}
+links: {}
 
 # Where alerts go: a JSON-lines file path (appended, flushed per event), or "-" for stdout.
 alerts: "alerts.jsonl"

@@ -15,6 +15,15 @@ One aircraft, one track (`airspace` rule 5): ids the config maps to another
 are folded into it, and two tracks that have been together since they began
 are fused into the one from the better source. A fused track takes its other
 source's reports only while its own source is silent.
+
+One identity, two aircraft: when reports under one id come from two places at
+once (a forged stream under a real address, two transponders set alike), the
+gated reports form a consistent run of their own while the track keeps being
+updated. After SPLIT_AFTER_S of that run the tracker keeps both: a second,
+suspect track `<id>~2` starts from the run, each later report goes to the
+track it fits, and both take part in conflict detection, so a forged stream
+cannot hide the real aircraft. Each split is one identity-conflict episode,
+logged and counted (`identity_conflicts`), until one of the two is dropped.
 """
 
 from __future__ import annotations
@@ -58,6 +67,10 @@ INITIAL_VELOCITY_SIGMA_MS = np.array([60.0, 60.0, 10.0])
 PAIR_START_GRACE_S = 2.0
 # Positions closer in time than this (two receivers) are too close to difference into a velocity.
 MIN_VELOCITY_BASE_S = 0.5
+# Gated reports consistent with each other for this long, while the track's own reports go on,
+# are a second aircraft under the same id.
+SPLIT_AFTER_S = 2.0
+TWIN_SUFFIX = "~2"
 
 _NO_SECOND = np.iinfo(np.int64).min  # ring slot never written
 
@@ -96,7 +109,7 @@ class Track:
 
     __slots__ = ("aircraft_id", "source", "aircraft_class", "callsign", "reported_on_ground",
                  "height_above_takeoff_m", "kf", "velocity_known", "time", "own_time", "first_time",
-                 "continuous_since", "ring", "ring_second", "gated_first", "gated_last")
+                 "continuous_since", "ring", "ring_second", "gated_first", "gated_last", "reports_in_run")
 
     def __init__(self, aircraft_id: str, obs: "Observation", kf: KalmanFilter) -> None:
         self.aircraft_id = aircraft_id
@@ -116,6 +129,7 @@ class Track:
         # First and last (time, position) of the current run of gated reports.
         self.gated_first: tuple[float, np.ndarray] | None = None
         self.gated_last: tuple[float, np.ndarray] | None = None
+        self.reports_in_run = 0
         self.record_posterior()
 
     @property
@@ -157,6 +171,10 @@ class TrackTable:
         self._together_since: dict[tuple[str, str], float] = {}  # pairs together since both began
         self._apart: set[tuple[str, str]] = set()  # pairs that were ever apart: two aircraft
         self.fusions = 0
+        # One identity heard from two places at once: id → its suspect twin's id.
+        self._twins: dict[str, str] = {}
+        self.identity_conflicts: list[tuple[float, str, str, float]] = []  # (time, id, twin, metres apart), to drain
+        self.identity_conflicts_total = 0
         self.superseded = Counter()  # fused reports not used (the track's own source was live), by id
         sh, sv = tracking.measurement_noise_horizontal_m, tracking.measurement_noise_vertical_m
         self._h_position = np.eye(3, 6)
@@ -194,6 +212,7 @@ class TrackTable:
     def reset(self) -> None:
         """Forget every track (a new recording starts); the configured id mapping stays."""
         self._tracks.clear()
+        self._twins.clear()
         self._alias = dict(self._configured_alias)
         self._together_since.clear()
         self._apart.clear()
@@ -210,6 +229,8 @@ class TrackTable:
             velocity = None  # the position is still good
         track_id = self.track_id(obs.aircraft_id)
         own = track_id == obs.aircraft_id
+        if track_id in self._twins:
+            track_id = self._nearer_of_twins(track_id, obs.time, position)
         track = self._tracks.get(track_id)
         if track is None:
             if len(self._tracks) >= self.tracking.max_aircraft and not self._make_room(position):
@@ -235,12 +256,16 @@ class TrackTable:
         # Reports a few ms apart (two receivers) are judged over one second, not on their jitter.
         implied_speed = math.sqrt(miss @ miss) / max(dt, 1.0)
         if implied_speed > self.tracking.gate_speed_ms:
-            if self._gated_run_is_established(track, obs.time, position):
+            run_s = self._gated_run_s(track, obs.time, position)
+            if run_s > REINIT_AFTER_S and obs.time - track.time > MAX_GAP_S:
                 self._restart(track, obs, position, velocity)
+                return True
+            if (run_s >= SPLIT_AFTER_S and track.reports_in_run >= 3 and obs.time - track.time <= MAX_GAP_S
+                    and track_id not in self._twins and not track_id.endswith(TWIN_SUFFIX)):
+                self._split(track, obs, position, velocity)
                 return True
             self.rejects.add("implausible jump", f"{obs.aircraft_id} implies {implied_speed:.0f} m/s")
             return False
-        track.gated_first = track.gated_last = None
         track.record_prediction(obs.time)
         kf = track.kf
         if first_velocity:
@@ -274,6 +299,12 @@ class TrackTable:
             del self._tracks[aircraft_id]
         if ids:
             gone = set(ids)
+            # An episode ends with either twin; reports under the id go to the one left.
+            self._twins = {a: t for a, t in self._twins.items() if a not in gone and t not in gone}
+            for base in [a[:-len(TWIN_SUFFIX)] for a in self._tracks if a.endswith(TWIN_SUFFIX)]:
+                if base in gone:  # the original went silent: its twin carries the id on
+                    self._tracks[base] = self._tracks.pop(base + TWIN_SUFFIX)
+                    self._tracks[base].aircraft_id = base
             self._alias = {a: k for a, k in self._alias.items() if k not in gone or a in self._configured_alias}
             self._together_since = {p: t for p, t in self._together_since.items() if not gone & set(p)}
             self._apart = {p for p in self._apart if not gone & set(p)}
@@ -392,26 +423,58 @@ class TrackTable:
             kf.P = self._r_full.copy()
         return kf
 
-    def _gated_run_is_established(self, track: Track, time: float, position: np.ndarray) -> bool:
-        """Note a gated report; True once gated reports have agreed with each other for REINIT_AFTER_S."""
+    def _gated_run_s(self, track: Track, time: float, position: np.ndarray) -> float:
+        """Note a gated report; how long the gated reports have agreed with each other.
+
+        The run survives the track's own reports in between (a second aircraft under the same
+        id reports all along), and restarts at a gated report that does not follow the last one.
+        """
         previous = track.gated_last
-        consistent = previous is not None and (
+        consistent = previous is not None and time - previous[0] <= REINIT_AFTER_S and (
             np.linalg.norm(position - previous[1]) / max(time - previous[0], 1.0) <= self.tracking.gate_speed_ms)
         if not consistent:
-            track.gated_first = (time, position)
+            track.gated_first, track.reports_in_run = (time, position), 0
         track.gated_last = (time, position)
-        return time - track.gated_first[0] > REINIT_AFTER_S
+        track.reports_in_run += 1
+        return time - track.gated_first[0]
 
-    def _restart(self, track: Track, obs: "Observation", position: np.ndarray, velocity: np.ndarray | None) -> None:
+    def _nearer_of_twins(self, track_id: str, time: float, position: np.ndarray) -> str:
+        """Of a track and its suspect twin, the one a report at `position` fits best."""
+        candidates = [t for t in (track_id, self._twins[track_id]) if t in self._tracks]
+        predicted = [self._tracks[t].kf.x[:3] + (time - self._tracks[t].time) * self._tracks[t].kf.x[3:]
+                     for t in candidates]
+        return candidates[int(np.argmin([np.linalg.norm(position - p) for p in predicted]))]
+
+    def _split(self, track: Track, obs: "Observation", position: np.ndarray, velocity: np.ndarray | None) -> None:
+        """Reports under `track`'s id from two places at once: the gated run becomes a suspect twin."""
+        twin_id = track.aircraft_id + TWIN_SUFFIX
+        twin = self._track_from_run(twin_id, track, obs, position, velocity)
+        self._tracks[twin_id] = twin
+        self._twins[track.aircraft_id] = twin_id
+        track.gated_first = track.gated_last = None
+        apart_m = float(np.linalg.norm(position - track.kf.x[:3]))
+        self.identity_conflicts.append((obs.time, track.aircraft_id, twin_id, apart_m))
+        self.identity_conflicts_total += 1
+        log.warning("identity conflict: reports under %s come from two places %.0f m apart at once; both are "
+                    "tracked (%s and %s, suspect) and both are checked for conflicts", track.aircraft_id, apart_m,
+                    track.aircraft_id, twin_id)
+
+    def _track_from_run(self, track_id: str, track: Track, obs: "Observation", position: np.ndarray,
+                        velocity: np.ndarray | None) -> Track:
+        """A new track at `position`, its velocity from the gated run when the report has none."""
         first_time, first_position = track.gated_first
         kf = self._new_filter(position, velocity)
-        restarted = Track(track.aircraft_id, obs, kf)
+        started = Track(track_id, obs, kf)
         if velocity is None:
-            # The gated run itself says how the aircraft moves.
             span = obs.time - first_time
             kf.x[3:] = (position - first_position) / span
             kf.P[3:, 3:] = 2.0 * self._r_position / span**2
-            restarted.velocity_known = True
+            started.velocity_known = True
+        return started
+
+    def _restart(self, track: Track, obs: "Observation", position: np.ndarray, velocity: np.ndarray | None) -> None:
+        first_time = track.gated_first[0]
+        restarted = self._track_from_run(track.aircraft_id, track, obs, position, velocity)
         log.info("track %s restarted %.0f m from where it was after %.0f s of gated reports",
                  track.aircraft_id, np.linalg.norm(position - track.kf.x[:3]), obs.time - first_time)
         self._tracks[track.aircraft_id] = restarted

@@ -77,6 +77,9 @@ class MetricsCollector:
                       [((), len(d.aircraft_seen))])
         yield counter("tracks_fused_total", "Tracks found to be one aircraft heard on two sources, and fused.",
                       [((), d.tracks.fusions)])
+        yield counter("identity_conflicts_total",
+                      "Ids heard from two places at once, each kept as two suspect tracks.",
+                      [((), d.tracks.identity_conflicts_total)])
         yield counter("reports_superseded_total",
                       "Reports of a fused track's second source not used while its own source was live.",
                       [((), sum(d.tracks.superseded.values()))])
