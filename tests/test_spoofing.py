@@ -104,3 +104,19 @@ def test_the_default_listens_on_the_loopback_and_every_interface_is_a_warning(tm
     daemon.send_signal(signal.SIGINT)
     daemon.communicate(timeout=30)
     assert any("listening on every network interface" in line for line in lines)
+
+
+def test_a_flood_from_one_sender_is_capped_and_the_others_still_get_through() -> None:
+    cfg = config.load(overrides=["predictor=cv", "rate_caps.per_sender_per_s=50"])
+    daemon = Daemon(cfg, load_predictor("cv"), sinks=[])
+    frame = geo.Site.from_reference(cfg.reference).local_frame()
+    flood = _adsb(frame, 0xC00001, 3000.0, 0.0)  # system 1, 2,000 a second
+    lat, lon, alt = (float(v) for v in frame.to_wgs84([100.0, 0.0, 50.0]))
+    for k in range(5):
+        for n in range(2000):
+            daemon.handle(T0 + k + n / 2000, flood, 0)
+        uav = PARSER.decode(bytearray(encode_global_position_int(7, lat, lon + k * 1e-5, alt, seq=k)))
+        daemon.handle(T0 + k + 0.9999, uav, 0)  # system 7 is not the flood
+    assert daemon.rejects.counts["rate cap: sender"] == 5 * (2000 - 50)
+    assert "sys7" in {t.aircraft_id for t in daemon.tracks}
+    assert daemon.cycle_stats.count >= 4

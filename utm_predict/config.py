@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -99,6 +99,12 @@ class Metrics:
 
 
 @dataclass(frozen=True)
+class RateCapsConfig:
+    per_link_per_s: float
+    per_sender_per_s: float
+
+
+@dataclass(frozen=True)
 class Web:
     port: int | None  # None: no live page
     bind: str
@@ -109,9 +115,11 @@ SOURCES = ("adsb", "own_uav", "remote_id")
 
 @dataclass(frozen=True)
 class Link:
-    """What one input link (by its connection string) may carry."""
+    """What one input link (by its connection string) may carry, and how it is signed."""
 
     sources: frozenset[str]
+    signing_key: bytes | None = field(default=None, repr=False)  # the secret, read from the key file
+    require_signed: bool = False
 
 
 @dataclass(frozen=True)
@@ -138,6 +146,7 @@ class Config:
     metrics: Metrics
     web: Web
     links: dict[str, Link]  # by connection string; a link not listed may carry every source
+    rate_caps: RateCapsConfig
 
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
@@ -267,13 +276,24 @@ def _links(value: Any) -> dict[str, Link]:
     links = {}
     for url, settings in value.items():
         key = f"links[{url!r}]"
-        if not isinstance(settings, dict) or set(settings) - {"sources"}:
-            raise ConfigError(f"config key {key} must be a mapping with sources, got {settings!r}")
+        if not isinstance(settings, dict) or set(settings) - {"sources", "signing_key", "require_signed"}:
+            raise ConfigError(f"config key {key} must be a mapping of sources, signing_key, require_signed, "
+                              f"got {settings!r}")
         sources = settings.get("sources", list(SOURCES))
         if not isinstance(sources, list) or not sources or set(sources) - set(SOURCES):
             raise ConfigError(f"config key {key}.sources must be a non-empty list of {', '.join(SOURCES)}, "
                               f"got {sources!r}")
-        links[_string(url, key)] = Link(frozenset(sources))
+        require = _boolean(settings.get("require_signed", False), f"{key}.require_signed")
+        key_file = settings.get("signing_key")
+        if key_file is None and require:
+            raise ConfigError(f"config key {key}.require_signed needs {key}.signing_key")
+        from utm_predict.mavlink.signing import read_key  # the mavlink package imports this module
+
+        try:
+            secret = None if key_file is None else read_key(_string(key_file, f"{key}.signing_key"))
+        except ValueError as exc:
+            raise ConfigError(f"config key {key}.signing_key: {exc}") from None
+        links[_string(url, key)] = Link(frozenset(sources), secret, require)
     return links
 
 
@@ -392,4 +412,7 @@ def from_mapping(m: dict[str, Any]) -> Config:
         metrics=Metrics(mx["port"], _string(mx["bind"], "metrics.bind")),
         web=Web(web["port"], _string(web["bind"], "web.bind")),
         links=_links(m["links"]),
+        rate_caps=RateCapsConfig(
+            _number(m["rate_caps"]["per_link_per_s"], "rate_caps.per_link_per_s", 1.0),
+            _number(m["rate_caps"]["per_sender_per_s"], "rate_caps.per_sender_per_s", 1.0)),
     )

@@ -29,6 +29,7 @@ from utm_predict.config import SOURCES, Config
 from utm_predict.conflict import Conflict, ConflictDetector
 from utm_predict.mavlink import collision
 from utm_predict.mavlink.decode import Decoder
+from utm_predict.mavlink.limits import RateCaps
 from utm_predict.mavlink.record import TlogRecorder
 from utm_predict.mavlink.source import MultiLinkSource, open_source
 from utm_predict.mavlink.tlog import MAX_BACKSTEP_S
@@ -169,6 +170,7 @@ class Daemon:
         self.cycle_listeners: list = []
         # Per input link (live only): the sources (adsb, own_uav, remote_id) it may report; none set, any.
         self.link_sources: list[frozenset[str]] = []
+        self.rate_caps = RateCaps(cfg.rate_caps.per_link_per_s, cfg.rate_caps.per_sender_per_s)
 
     def _usable(self, predictor: Predictor):
         """The predictor and its card, or constant velocity where the model was trained at another site."""
@@ -190,6 +192,11 @@ class Daemon:
         self.advance(time)
         if msg is None:
             return
+        if link is not None:
+            refused = self.rate_caps.refusal(time, link, msg.get_srcSystem())
+            if refused:
+                self.rejects.add(refused, f"link {link}, system {msg.get_srcSystem()}")
+                return
         kind = msg.get_type()
         # Ids missing from the dialect count as one type: corrupt input can carry any of 2^24 of them.
         self.messages["UNKNOWN" if kind.startswith("UNKNOWN_") else kind] += 1
@@ -344,11 +351,10 @@ def build(cfg: Config) -> Daemon:
 def add_collision_output(daemon: Daemon, source) -> None:
     """Also send the alerts as MAVLink COLLISION messages, when the config enables it.
 
-    `source`: the input, whose live links (every one) carry them when `collision_output.connect` is null."""
+    `source`: the input, whose live links (every one, each signed as it is) carry them when
+    `collision_output.connect` is null."""
     if daemon.cfg.collision_output.enabled:
-        sink = collision.open_sink(daemon.cfg.collision_output, daemon.cfg.alert_levels, source)
-        if sink is not None:
-            daemon.alerts.sinks.append(sink)
+        daemon.alerts.sinks.extend(collision.open_sinks(daemon.cfg.collision_output, daemon.cfg.alert_levels, source))
 
 
 class _StopFlag:
@@ -427,7 +433,7 @@ def run_live(cfg: Config, record: str | Path | None = None) -> int:
     daemon = build(cfg)
     stop = _StopFlag()
     stop.install()
-    source = MultiLinkSource(cfg.connect, daemon.rejects)
+    source = MultiLinkSource(cfg.connect, daemon.rejects, links=cfg.links)
     if source.live:  # message time is receive time: an overrunning cycle skips what the clock has passed
         daemon.clock = source.now
     daemon.link_sources = [cfg.links[url].sources if url in cfg.links else frozenset(SOURCES) for url in cfg.connect]

@@ -27,14 +27,30 @@ reference:
 connect: "udpin:127.0.0.1:14550"
 
 # What each input link may carry, by its connection string as written in `connect`:
-# `sources`, the kinds of report it may bring (adsb: ADSB_VEHICLE; own_uav:
-# GLOBAL_POSITION_INT; remote_id: OPEN_DRONE_ID). A report of another kind arriving on it is
-# rejected, counted as "source not allowed on link". A link not listed may carry any.
-# Example: an ADS-B receiver that must not speak for UAVs, and the ground station's link:
+# - sources: the kinds of report it may bring (adsb: ADSB_VEHICLE; own_uav:
+#   GLOBAL_POSITION_INT; remote_id: OPEN_DRONE_ID). A report of another kind arriving on it is
+#   rejected, counted as "source not allowed on link".
+# - signing_key: a MAVLink 2 signing key file (64 hex digits, or a passphrase whose SHA-256 is
+#   the key, as MAVProxy's `signing setup` makes it), readable by its owner only (chmod 600).
+#   COLLISION output on the link is signed with it.
+# - require_signed: true takes only packets signed with that key; the rest are rejected as
+#   "unsigned packet", "bad signature" or "signature replayed" (an old timestamp sent again).
+#   false (the default) also takes unsigned packets, never a badly signed one.
+# A link not listed may carry any source, unsigned. Example: the ADS-B receiver's link, which
+# must not speak for UAVs, and the ground station's, signed:
 #   links:
 #     "udpin:127.0.0.1:14550": {sources: [adsb]}
-#     "udpin:127.0.0.1:14551": {sources: [own_uav, remote_id]}
+#     "udpin:127.0.0.1:14551": {sources: [own_uav, remote_id], signing_key: /etc/utm-predict/gcs.key,
+#                               require_signed: true}
 links: {}
+
+# Messages a second that one input link, and one MAVLink system id on it, may bring; the excess
+# is skipped before decoding and counted ("rate cap: link", "rate cap: sender"). An ADS-B
+# receiver forwards every aircraft under one system id: a busy sky is some 100 aircraft at
+# 2 Hz, plus Remote ID.
+rate_caps:
+  per_link_per_s: 5000
+  per_sender_per_s: 1000
 
 # Where alerts go: a JSON-lines file path (appended, flushed per event), or "-" for stdout.
 alerts: "alerts.jsonl"

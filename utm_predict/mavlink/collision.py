@@ -45,11 +45,14 @@ class CollisionSink:
     by the other sinks and the daemon must go on.
     """
 
-    def __init__(self, levels: tuple[AlertLevel, ...], link, close_link: bool = True) -> None:
+    def __init__(self, levels: tuple[AlertLevel, ...], link, close_link: bool = True, signing=None) -> None:
+        """`signing`: the link's signing state, so that what it is sent is signed with its key."""
         self._most_severe = levels[-1].name
         self._link = link
         self._close_link = close_link
         self._packer = mavlink.MAVLink(link, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        if signing is not None:
+            self._packer.signing = signing
         self.sent = 0
         self.failed = 0
 
@@ -79,15 +82,17 @@ class CollisionSink:
             self._link.close()
 
 
-def open_sink(output: CollisionOutput, levels: tuple[AlertLevel, ...],
-              source: MessageSource | MultiLinkSource) -> CollisionSink | None:
-    """The sink `output` asks for: on its own connection, or on the input links of a live `source` (all of them).
+def open_sinks(output: CollisionOutput, levels: tuple[AlertLevel, ...],
+               source: MessageSource | MultiLinkSource) -> list[CollisionSink]:
+    """The sinks `output` asks for: on its own connection, or one on each input link of a live
+    `source` (each signing with its link's key, if it has one).
 
     None (with a warning) when it asks for the input link and `source` is a tlog.
     """
     if output.connect is not None:
-        return CollisionSink(levels, _connect(output.connect))
-    if source.live:
-        return CollisionSink(levels, source, close_link=False)  # the source closes its own link
+        return [CollisionSink(levels, _connect(output.connect))]
+    if source.live:  # the source closes its own links
+        links = getattr(source, "links", [source])
+        return [CollisionSink(levels, link, close_link=False, signing=getattr(link, "signing", None)) for link in links]
     log.warning("collision_output.connect is null and a replay has no link to send on: no COLLISION output")
-    return None
+    return []

@@ -18,13 +18,14 @@ import queue
 import sys
 import threading
 import time as clock
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from itertools import chain, pairwise
 from pathlib import Path
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from utm_predict.mavlink.signing import link_signing, refusal
 from utm_predict.mavlink.tlog import MAX_BACKSTEP_S, read_tlog
 from utm_predict.rejects import Rejects
 
@@ -133,13 +134,17 @@ class LinkSource(MessageSource):
 
     live = True
 
-    def __init__(self, url: str, rejects: Rejects) -> None:
+    def __init__(self, url: str, rejects: Rejects, signing_key: bytes | None = None, require_signed: bool = False,
+                 link_id: int = 0) -> None:
+        """`signing_key`: the link's MAVLink 2 signing secret (`mavlink.signing`); None, no signing."""
         super().__init__(rejects)
         self.url = url
         self._closed = False
+        self.signing_key = signing_key
+        self.signing = None if signing_key is None else link_signing(signing_key, require_signed, link_id)
         # Times the connection was dropped: bytes read before and after a drop belong to different streams.
         self.drops = 0
-        self._parser, self._parser_drops = _stream_parser(), 0
+        self._parser, self._parser_drops = self._new_parser(), 0
         # A COLLISION write from the daemon's thread must not iterate a UDP
         # listener's peers while the reader thread adds to them.
         self._io = threading.Lock()
@@ -179,22 +184,30 @@ class LinkSource(MessageSource):
         if self._datagrams:
             # A datagram holds whole packets: what is left over is a broken
             # packet, and must not swallow the start of the next datagram.
-            parser = _stream_parser()
+            parser = self._new_parser()
             parsed = parser.parse_buffer(data) or []
             if parser.buf_len():
                 self.rejects.add("bad_data", f"{parser.buf_len()} bytes of an incomplete packet in a datagram")
         else:
             if drops != self._parser_drops:
                 # Bytes of the old connection cannot complete a packet of the new one.
-                self._parser, self._parser_drops = _stream_parser(), drops
+                self._parser, self._parser_drops = self._new_parser(), drops
             parsed = self._parser.parse_buffer(data) or []
         messages = []
         for msg in parsed:
-            if msg.get_type() == "BAD_DATA":
-                self.rejects.add("crc" if "CRC" in msg.reason else "bad_data", msg.reason)
-            else:
+            if msg.get_type() != "BAD_DATA":
                 messages.append(msg)
+            elif self.signing is not None and msg.reason == "Invalid signature":
+                self.rejects.add(refusal(msg.data, self.signing_key), self.url)
+            else:
+                self.rejects.add("crc" if "CRC" in msg.reason else "bad_data", msg.reason)
         return messages
+
+    def _new_parser(self) -> mavlink.MAVLink:
+        parser = _stream_parser()
+        if self.signing is not None:
+            parser.signing = self.signing  # one signing state: a replayed timestamp is caught across datagrams
+        return parser
 
     def _read(self) -> bytes:
         """Bytes received within TICK_S, possibly none."""
@@ -266,8 +279,11 @@ class MultiLinkSource:
     times as link 0. Use as a context manager or call close().
     """
 
-    def __init__(self, connect: str | Sequence[str], rejects: Rejects, max_queued: int = MAX_QUEUED_READS) -> None:
+    def __init__(self, connect: str | Sequence[str], rejects: Rejects, max_queued: int = MAX_QUEUED_READS,
+                 links: Mapping | None = None) -> None:
+        """`links`: connection string → its `config.Link` settings (signing); a link not in it is unsigned."""
         urls = link_urls(connect)
+        links = links or {}
         self.rejects = rejects
         self.latest_time: float | None = None
         self.links: list[LinkSource] = []
@@ -285,8 +301,10 @@ class MultiLinkSource:
             self._tlog = TlogSource(urls[0], rejects)
             return
         try:
-            for url in urls:
-                self.links.append(LinkSource(url, rejects))
+            for index, url in enumerate(urls):
+                settings = links.get(url)
+                self.links.append(LinkSource(url, rejects, getattr(settings, "signing_key", None),
+                                             getattr(settings, "require_signed", False), link_id=index))
         except ValueError:
             self.close()
             raise
