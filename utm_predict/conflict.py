@@ -185,13 +185,22 @@ class ConflictDetector:
         items = (pair[item], chunk[item], sa, sb)
 
         first = np.full((p, s * s), np.inf)  # first second of loss of each sample pair
-        best = np.full(p, np.inf)  # smallest severity, squared
-        for q, c, ka, kb, h2, v2 in _passes(chunked, i, j, items):
+        # Per item: its smallest severity max(h/H, v/V)², where in (sample pair, second) order it
+        # first comes, and the squared distances there; the pair's closest approach is among them.
+        n_items = len(items[0])
+        item_best, item_order = np.empty(n_items), np.empty(n_items, dtype=np.int64)
+        item_h2, item_v2 = np.empty(n_items), np.empty(n_items)
+        seconds = chunked.shape[2] * CHUNK_S
+        for part, q, c, ka, kb, h2, v2 in _passes(chunked, i, j, items):
             los = (h2 < h_sep2[q, None]) & (v2 < v_sep2[q, None])
             hit = los.any(axis=1)
             np.minimum.at(first, (q[hit], ka[hit] * s + kb[hit]), c[hit] * CHUNK_S + los[hit].argmax(axis=1) + 1.0)
-            # fmin: the padded seconds past the lookahead are NaN.
-            np.fmin.at(best, q, np.fmin.reduce(np.maximum(h2 / h_sep2[q, None], v2 / v_sep2[q, None]), axis=1))
+            severity = np.maximum(h2 / h_sep2[q, None], v2 / v_sep2[q, None])
+            severity[np.isnan(severity)] = np.inf  # the padded seconds past the lookahead
+            second = severity.argmin(axis=1)
+            rows = np.arange(len(q))
+            item_best[part], item_h2[part], item_v2[part] = severity[rows, second], h2[rows, second], v2[rows, second]
+            item_order[part] = (ka * s + kb) * seconds + c * CHUNK_S + second
 
         losing = np.flatnonzero(current | np.isfinite(first).any(axis=1))
         current, first = current[losing], first[losing]
@@ -200,48 +209,40 @@ class ConflictDetector:
         if len(losing) == 0:
             nothing = np.zeros(0)
             return losing, first_loss, nothing, nothing, current
-        h2_min, v2_min = _closest(chunked, i, j, items, losing, best[losing], h_sep2, v_sep2)
+        best, h2_min, v2_min = _closest(p, items[0], item_best, item_order, item_h2, item_v2)
+        best, h2_min, v2_min = best[losing], h2_min[losing], v2_min[losing]
         h2_now, v2_now = h2_now[losing], v2_now[losing]
-        later = best[losing] < np.maximum(h2_now / h_sep2[losing], v2_now / v_sep2[losing])
+        later = best < np.maximum(h2_now / h_sep2[losing], v2_now / v_sep2[losing])
         min_h = np.sqrt(np.where(later, h2_min, h2_now))
         min_v = np.sqrt(np.where(later, v2_min, v2_now))
         return losing, first_loss, min_h, min_v, current
 
 
-
 def _passes(chunked: np.ndarray, i: np.ndarray, j: np.ndarray, items: tuple):
     """Squared horizontal and vertical gaps (M, CHUNK_S) of the (pair, chunk, sample a, sample b)
-    items, ITEMS_PER_PASS at a time, with the items' pair, chunk and sample indices."""
+    items, ITEMS_PER_PASS at a time, with the pass's slice of the items and their indices."""
     pair, chunk, sa, sb = items
     for start in range(0, len(pair), ITEMS_PER_PASS):
         part = slice(start, start + ITEMS_PER_PASS)
         q, c, ka, kb = pair[part], chunk[part], sa[part], sb[part]
         d = chunked[i[q], ka, c] - chunked[j[q], kb, c]  # (M, CHUNK_S, 3)
-        yield q, c, ka, kb, d[..., 0] ** 2 + d[..., 1] ** 2, d[..., 2] ** 2
+        yield part, q, c, ka, kb, d[..., 0] ** 2 + d[..., 1] ** 2, d[..., 2] ** 2
 
 
-def _closest(chunked, i, j, items, losing, best, h_sep2, v_sep2):
-    """Squared horizontal and vertical distance at each losing pair's smallest severity `best`:
-    the first such second in (sample a, sample b, second) order, as a full scan would pick."""
-    s, seconds = chunked.shape[1], chunked.shape[2] * chunked.shape[3]
-    position = np.full(len(i), -1)
-    position[losing] = np.arange(len(losing))
-    keep = position[items[0]] >= 0
-    found = []
-    for q, c, ka, kb, h2, v2 in _passes(chunked, i, j, tuple(x[keep] for x in items)):
-        severity = np.maximum(h2 / h_sep2[q, None], v2 / v_sep2[q, None])
-        row, second = np.nonzero(severity == best[position[q]][:, None])
-        flat = (ka[row] * s + kb[row]) * seconds + c[row] * CHUNK_S + second
-        found.append((position[q[row]], flat, h2[row, second], v2[row, second]))
-    h2_min, v2_min = np.full(len(losing), np.inf), np.full(len(losing), np.inf)
-    if not found:  # every losing pair is losing separation now, and none of its samples later
-        return h2_min, v2_min
-    where, flat, h2, v2 = (np.concatenate(x) for x in zip(*found))
-    order = np.full(len(losing), np.iinfo(np.int64).max)
-    np.minimum.at(order, where, flat)
-    chosen = flat == order[where]
-    h2_min[where[chosen]], v2_min[where[chosen]] = h2[chosen], v2[chosen]
-    return h2_min, v2_min
+def _closest(p: int, pair: np.ndarray, item_best: np.ndarray, item_order: np.ndarray, item_h2: np.ndarray,
+             item_v2: np.ndarray):
+    """Per pair: the smallest severity over its items and the squared distances where it first
+    comes in (sample a, sample b, second) order, as a scan of every second would pick (inf where
+    the pair has no item)."""
+    best = np.full(p, np.inf)
+    np.minimum.at(best, pair, item_best)
+    candidate = item_best == best[pair]
+    order = np.full(p, np.iinfo(np.int64).max)
+    np.minimum.at(order, pair[candidate], item_order[candidate])
+    chosen = candidate & (item_order == order[pair])
+    h2_min, v2_min = np.full(p, np.inf), np.full(p, np.inf)
+    h2_min[pair[chosen]], v2_min[pair[chosen]] = item_h2[chosen], item_v2[chosen]
+    return best, h2_min, v2_min
 
 
 def _chunked(future: np.ndarray) -> np.ndarray:
