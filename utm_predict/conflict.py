@@ -21,6 +21,7 @@ every sample of the other at every second, vectorised over pairs.
 
 from __future__ import annotations
 
+import bisect
 import time
 from dataclasses import dataclass
 
@@ -59,7 +60,8 @@ class Conflict:
         """Share of sample pairs whose first loss of separation comes within `horizon_s`; 1.0 now."""
         if self.current_los:
             return 1.0
-        return float(np.searchsorted(self.first_loss_s, horizon_s, side="right")) / self.sample_pairs
+        # bisect on the sorted tuple: an array made per call costs more than the search.
+        return bisect.bisect_right(self.first_loss_s, horizon_s) / self.sample_pairs
 
     @property
     def probability(self) -> float:
@@ -69,7 +71,8 @@ class Conflict:
     @property
     def time_to_los_s(self) -> float:
         """Median first-loss second over the sample pairs that lose separation; 0.0 now."""
-        return float(np.median(self.first_loss_s))
+        losses, n = self.first_loss_s, len(self.first_loss_s)  # sorted
+        return float(losses[n // 2] if n % 2 else (losses[n // 2 - 1] + losses[n // 2]) / 2)
 
     @property
     def earliest_time_to_los_s(self) -> float:

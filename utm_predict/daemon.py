@@ -18,9 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
+from scipy.ndimage import label
 
 from utm_predict import geo
 from utm_predict.airspace import AirspaceRules, AirspaceState
@@ -48,9 +46,10 @@ WIND_MESSAGES = ("WIND", "WIND_COV")
 # A reference point farther than this from the site a model was trained at is another
 # airfield: the model says nothing about its traffic.
 MODEL_SITE_TOLERANCE_M = 5000.0
-# Aircraft this close (horizontally) are neighbours in the model's scene; TrajAir's scenes are
-# one terminal area, under 12 km across.
-SCENE_LINK_KM = 12.0
+# Aircraft this close (horizontally) are always neighbours in the model's scene; TrajAir's
+# scenes are one terminal area, under 12 km across.
+SCENE_CELL_KM = 12.0
+MAX_SCENE_CELLS = 1_000_000
 # A forward jump in message time longer than this skips the missed cycles
 # instead of running each one on stale tracks.
 MAX_CATCH_UP_CYCLES = 5
@@ -76,16 +75,23 @@ class CycleStats:
 
 
 def scenes(now_km: np.ndarray) -> np.ndarray:
-    """(A,) scene ids: aircraft linked by chains of neighbours within SCENE_LINK_KM share one.
+    """(A,) scene ids: aircraft in touching SCENE_CELL_KM grid cells share one.
 
     A model's scene is the traffic flying together (TrajAir: everything in one terminal area);
-    aircraft at two airfields far apart are two scenes, and never attend to each other.
+    aircraft at two airfields far apart are two scenes, and never attend to each other. Aircraft
+    within SCENE_CELL_KM of each other always share a scene; a grid makes it linear in A.
     """
     if len(now_km) < 2:
         return np.zeros(len(now_km), dtype=np.int64)
-    pairs = cKDTree(now_km[:, :2]).query_pairs(SCENE_LINK_KM, output_type="ndarray")
-    links = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(now_km),) * 2)
-    return connected_components(links, directed=False)[1].astype(np.int64)
+    cell = np.floor(now_km[:, :2] / SCENE_CELL_KM).astype(np.int64)
+    cell -= cell.min(axis=0)
+    shape = tuple(cell.max(axis=0) + 1)
+    if shape[0] * shape[1] > MAX_SCENE_CELLS:  # traffic over a continent: one scene per occupied cell
+        return np.unique(cell, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    occupied = np.zeros(shape, dtype=bool)
+    occupied[cell[:, 0], cell[:, 1]] = True
+    labels, _ = label(occupied, structure=np.ones((3, 3)))
+    return labels[cell[:, 0], cell[:, 1]].astype(np.int64)
 
 
 def wind_along_model_axes(from_deg: float, speed_ms: float, frame_map: geo.FrameMap) -> np.ndarray:
