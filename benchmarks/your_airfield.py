@@ -63,10 +63,12 @@ def convert_splits(data: Path, work: Path, split: str, subsets: list[str]) -> li
     return paths
 
 
-def shipped_options(name: str) -> dict:
+def shipped_options(name: str, **changes) -> dict:
+    """The fit settings of the shipped model, for a model trained the same way (GMR-net without its
+    TrajAir1 baseline network, which these measurements do not score)."""
     stored = ckpt.load(registry.shipped_checkpoint(f"{name}.pt"))
     if name == "gmrnet":
-        return dict(stored.data["options"])
+        return dict(stored.data["options"], trajair1_epochs=0, **changes)
     return {k: v for k, v in stored.settings.items()}
 
 
@@ -168,7 +170,7 @@ def frames(data: Path, work: Path, subsets: list[str]) -> tuple[str, dict]:
     return "\n".join(lines) + "\n", figures
 
 
-def traffic(data: Path, work: Path, hours: list[float]) -> tuple[str, dict]:
+def traffic(data: Path, work: Path, hours: list[float], epochs: int) -> tuple[str, dict]:
     tlogs = convert_splits(data, work, "train", list(SUBSETS))
     cfg = config.load()
     rows = recorded.read_traffic(tlogs, cfg, training.MODEL_CLASSES).rows
@@ -189,15 +191,18 @@ def traffic(data: Path, work: Path, hours: list[float]) -> tuple[str, dict]:
                 card = ModelCard(geo.Site.from_reference(cfg.reference), ModelDomain.covering(
                     np.concatenate([windows.past, windows.future], axis=1), training.MODEL_CLASSES))
                 trainer = registry.trainer_of(name)
+                options = shipped_options(name, epochs=epochs) if name == "gmrnet" else shipped_options(name)
                 trainer(windows, {"source": "tlogs", "hours": h, "stride": training.DEFAULT_STRIDE}, card, str(out),
-                        0, shipped_options(name), str(init) if init else None)
+                        0, options, str(init) if init else None)
             scores = test_scores(name, out, data)
             figures["runs"].append({"hours": h, "model": label, "windows": len(windows), "test": scores})
             print(_row(f"{label}, {h:g} h", scores), flush=True)
     lines = ["# How much recorded traffic a site needs", "",
-             f"    python benchmarks/your_airfield.py traffic --hours {','.join(f'{h:g}' for h in hours)}", "",
+             f"    python benchmarks/your_airfield.py traffic --hours {','.join(f'{h:g}' for h in hours)} "
+             f"--epochs {epochs}", "",
              f"The first H hours with traffic of the four train-split recordings ({total_h:.0f} h in all), "
-             "trained at the shipped settings, scored on the four test splits (best of 5, 1 Hz, ADE / FDE km). "
+             f"trained at the shipped settings (GMR-net's networks for at most {epochs} epochs), scored on the "
+             "four test splits (best of 5, 1 Hz, ADE / FDE km). "
              "All of it is the round trip's tlog row (`your_airfield_round-trip.md`).", "",
              "| model | hours | windows | " + " | ".join(SUBSETS) + " | mean ADE |",
              "|---|---|---|" + "---|" * (len(SUBSETS) + 1)]
@@ -215,6 +220,7 @@ def main() -> int:
     parser.add_argument("--work", type=Path, default=REPO / "benchmarks" / "work", help="converted tlogs and models")
     parser.add_argument("--subsets", default="7days1,7days4", help="frames: the test recordings to move")
     parser.add_argument("--hours", default="3,24", help="traffic: hours of recorded traffic to train on")
+    parser.add_argument("--epochs", type=int, default=20, help="traffic: GMR-net network epochs, at most")
     args = parser.parse_args()
     if not (args.data / "7days1").is_dir():
         print(f"TrajAir not found at {args.data}: nothing measured")
@@ -226,7 +232,7 @@ def main() -> int:
     elif args.measure == "frames":
         text, figures = frames(args.data, args.work, args.subsets.split(","))
     else:
-        text, figures = traffic(args.data, args.work, [float(h) for h in args.hours.split(",")])
+        text, figures = traffic(args.data, args.work, [float(h) for h in args.hours.split(",")], args.epochs)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"your_airfield_{args.measure}.md").write_text(text)
     (RESULTS / f"your_airfield_{args.measure}.json").write_text(json.dumps(figures, indent=1) + "\n")
