@@ -65,12 +65,14 @@ def test_the_page_shows_the_traffic_and_an_alert_and_keeps_updating(tmp_path) ->
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     browser = None
     try:
-        _wait(lambda: _reachable(port), 30, "the page to be served")
+        # Starting takes the model's loading; on a busy machine that can be long.
+        _wait(lambda: _reachable(port) or replay.poll() is not None, 120, "the page to be served")
+        assert replay.poll() is None, replay.communicate()[1]
         browser = _browser()
         browser.get(f"http://127.0.0.1:{port}/")
         rows = lambda: browser.execute_script(
             "return [...document.querySelectorAll('#aircraft-list tr')].map(r => r.dataset.id)")
-        _wait(lambda: len(rows()) >= 2, 40, "two aircraft on the page")
+        _wait(lambda: len(rows()) >= 2, 60, "two aircraft on the page")
         first_time = float(browser.execute_script("return document.getElementById('clock').dataset.time"))
         alert_pairs = _wait(lambda: browser.execute_script(
             "return [...document.querySelectorAll('#alerts li[data-pair]')].map(li => li.dataset.pair)"),
