@@ -161,8 +161,8 @@ tracking:
   min_height_m: -300.0
   # Aircraft tracked at once. A new aircraft beyond it takes the place of the one farthest
   # from the reference if it is nearer, and is otherwise rejected ("track table full",
-  # counted and logged once). The default keeps a GMR-net cycle inside 1 s on two cores with
-  # every aircraft in one terminal area (benchmarks/results/scale_dense.txt).
+  # counted and logged once). With every aircraft in one terminal area, a GMR-net cycle of 500
+  # takes about the 1 s period on two cores (benchmarks/results/scale_dense.txt).
   max_aircraft: 500
   # Kalman filter noise (constant-velocity model, 1 sigma), tuned on TrajAir tracks with
   # benchmarks/tune_tracking.py: these maximise the likelihood of the 1 s innovations on the
