@@ -144,3 +144,26 @@ def test_live_daemon_sends_collision_back_on_its_input_link(tmp_path: Path) -> N
     assert daemon.returncode == 0, err
     assert received, f"no COLLISION message came back\n{err}"
     assert sorted(m.id for m in received[:2]) == [0x4D2F10, 0xA1B2C3]
+
+
+def test_collision_names_twins_and_other_links_by_their_address_and_skips_remote_id() -> None:
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from utm_predict.mavlink.collision import threat_of
+
+    assert threat_of("A1B2C3~2") == (mavlink.MAV_COLLISION_SRC_ADSB, 0xA1B2C3)
+    assert threat_of("sys7@2") == (mavlink.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, 7)
+    assert threat_of("rid:1596F350457AB") is None
+
+
+def test_an_alert_between_a_remote_id_uav_and_adsb_traffic_sends_the_one_collision_it_can() -> None:
+    import io
+
+    from utm_predict.alerts import AlertEvent
+    from utm_predict.mavlink.collision import CollisionSink
+
+    out = io.BytesIO()
+    sink = CollisionSink(config.load().alert_levels, out, close_link=False)
+    sink.emit(AlertEvent(0.0, "raised", "caution", ("A1B2C3", "rid:1596F350457AB"), 0.5, 20.0, 15.0, 60.0, 10.0,
+                         "cv", False, "abc", ("light", "uav")))
+    assert sink.sent == 1 and sink.unnamed == 1 and len(out.getvalue()) > 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import socket
 import time
@@ -61,24 +62,35 @@ def test_a_key_file_others_can_read_is_refused_naming_it(tmp_path) -> None:
     loose.chmod(0o600)
     link = config.load(settings).links["udpin:127.0.0.1:14550"]
     assert link.signing_key == KEY and link.require_signed  # a passphrase's SHA-256, as MAVProxy makes it
-    assert "KEY" not in repr(link) and str(KEY) not in repr(link)
+    assert KEY.hex() not in repr(link) and repr(KEY) not in repr(link)  # a logged config shows no secret
 
 
-def test_a_signed_link_takes_only_packets_signed_with_its_key_and_signs_its_collisions(tmp_path) -> None:
+@contextlib.contextmanager
+def _signed_link(require_signed: bool):
+    """A live UDP link signed with KEY, its rejects, and a socket sending to it (and hearing back)."""
     port = _free_udp_port()
     url = f"udpin:127.0.0.1:{port}"
     rejects = Rejects()
-    source = MultiLinkSource([url], rejects, links={url: Link(frozenset({"adsb"}), KEY, True)})
+    source = MultiLinkSource([url], rejects, links={url: Link(frozenset({"adsb"}), KEY, require_signed)})
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sender.settimeout(5)
+    sender.connect(("127.0.0.1", port))
     try:
+        yield source, rejects, sender
+    finally:
+        sender.close()
+        source.close()
+
+
+def test_a_signed_link_takes_only_packets_signed_with_its_key_and_signs_its_collisions() -> None:
+    with _signed_link(require_signed=True) as (source, rejects, sender):
         signed = _packer(KEY)
         good = [_adsb(signed, 0xA00001 + k) for k in range(3)]
         for packet in good:
-            sender.sendto(packet, ("127.0.0.1", port))
-        sender.sendto(_adsb(_packer(None), 0xB00001), ("127.0.0.1", port))  # unsigned
-        sender.sendto(_adsb(_packer(hashlib.sha256(b"wrong").digest(), system_id=2), 0xB00002), ("127.0.0.1", port))
-        sender.sendto(good[0], ("127.0.0.1", port))  # recorded and sent again
+            sender.send(packet)
+        sender.send(_adsb(_packer(None), 0xB00001))  # unsigned
+        sender.send(_adsb(_packer(hashlib.sha256(b"wrong").digest(), system_id=2), 0xB00002))
+        sender.send(good[0])  # recorded and sent again
         got = _receive(source, 2.0)
         assert sorted(m.ICAO_address for m in got) == [0xA00001, 0xA00002, 0xA00003]
         assert rejects.counts["unsigned packet"] == 1
@@ -95,24 +107,13 @@ def test_a_signed_link_takes_only_packets_signed_with_its_key_and_signs_its_coll
         data, _ = sender.recvfrom(4096)
         msg = checker.parse_buffer(data)[0]
         assert msg.get_type() == "COLLISION" and data[2] & mavlink.MAVLINK_IFLAG_SIGNED
-    finally:
-        sender.close()
-        source.close()
 
 
-def test_without_require_signed_unsigned_packets_pass_and_bad_signatures_do_not(tmp_path) -> None:
-    port = _free_udp_port()
-    url = f"udpin:127.0.0.1:{port}"
-    rejects = Rejects()
-    source = MultiLinkSource([url], rejects, links={url: Link(frozenset({"adsb"}), KEY, False)})
-    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        sender.sendto(_adsb(_packer(None), 0xB00001), ("127.0.0.1", port))
-        sender.sendto(_adsb(_packer(hashlib.sha256(b"wrong").digest()), 0xB00002), ("127.0.0.1", port))
-        sender.sendto(_adsb(_packer(KEY), 0xA00001), ("127.0.0.1", port))
+def test_without_require_signed_unsigned_packets_pass_and_bad_signatures_do_not() -> None:
+    with _signed_link(require_signed=False) as (source, rejects, sender):
+        sender.send(_adsb(_packer(None), 0xB00001))
+        sender.send(_adsb(_packer(hashlib.sha256(b"wrong").digest()), 0xB00002))
+        sender.send(_adsb(_packer(KEY), 0xA00001))
         got = _receive(source, 2.0)
         assert sorted(m.ICAO_address for m in got) == [0xA00001, 0xB00001]
         assert rejects.counts["bad signature"] == 1 and "unsigned packet" not in rejects.counts
-    finally:
-        sender.close()
-        source.close()

@@ -97,11 +97,16 @@ class MetricsCollector:
         yield gauge("predictor_info", "The trajectory predictor in use.", [((d.predictor.name,), 1)], ["predictor"])
 
 
+def metrics_registry(daemon, lock: threading.Lock) -> CollectorRegistry:
+    """A registry holding the daemon's metrics, read under `lock`."""
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(MetricsCollector(daemon, lock))
+    return registry
+
+
 def render_metrics(daemon, lock: threading.Lock | None = None) -> str:
     """The Prometheus text exposition of the daemon's figures."""
-    registry = CollectorRegistry(auto_describe=False)
-    registry.register(MetricsCollector(daemon, lock or threading.Lock()))
-    return generate_latest(registry).decode()
+    return generate_latest(metrics_registry(daemon, lock or threading.Lock())).decode()
 
 
 class LiveView:
@@ -196,8 +201,7 @@ class WebServer:
             daemon.alerts.sinks.append(view)
             daemon.cycle_listeners.append(view.publish)
         self.view = view
-        registry = CollectorRegistry(auto_describe=False)
-        registry.register(MetricsCollector(daemon, lock))
+        registry = metrics_registry(daemon, lock)
         page_bytes = resources.files("utm_predict").joinpath("web_page.html").read_bytes() if page else b""
         site_json = json.dumps(view.site) if view else "{}"
         stopping = threading.Event()

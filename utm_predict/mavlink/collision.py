@@ -30,11 +30,19 @@ SYSTEM_ID = 255
 COMPONENT_ID = mavlink.MAV_COMP_ID_ADSB
 
 
-def threat_of(aircraft_id: str) -> tuple[int, int]:
-    """(MAV_COLLISION_SRC, id) of an aircraft id: "A1B2C3" (ICAO, hex) or "sys7" (MAVLink system id)."""
-    if aircraft_id.startswith("sys"):
-        return mavlink.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, int(aircraft_id[3:])
-    return mavlink.MAV_COLLISION_SRC_ADSB, int(aircraft_id, 16)
+def threat_of(aircraft_id: str) -> tuple[int, int] | None:
+    """(MAV_COLLISION_SRC, id) of an aircraft id, or None when COLLISION cannot name it.
+
+    "A1B2C3" is an ICAO address (hex), "sys7" a MAVLink system id; the link ("sys7@2") and a
+    suspect twin ("A1B2C3~2") name the same address. A Remote ID ("rid:...") has no MAVLink
+    collision source.
+    """
+    base = aircraft_id.partition("@")[0].partition("~")[0]
+    if base.startswith("sys") and base[3:].isdigit():
+        return mavlink.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, int(base[3:])
+    if len(base) == 6 and all(c in "0123456789ABCDEF" for c in base):
+        return mavlink.MAV_COLLISION_SRC_ADSB, int(base, 16)
+    return None
 
 
 class CollisionSink:
@@ -55,6 +63,7 @@ class CollisionSink:
             self._packer.signing = signing
         self.sent = 0
         self.failed = 0
+        self.unnamed = 0  # threats COLLISION has no source for (Remote ID)
 
     def threat_level(self, event: AlertEvent) -> int:
         if event.event == "cleared":
@@ -66,7 +75,14 @@ class CollisionSink:
     def emit(self, event: AlertEvent) -> None:
         level = self.threat_level(event)
         for threat in event.aircraft:
-            src, threat_id = threat_of(threat)
+            named = threat_of(threat)
+            if named is None:
+                if not self.unnamed:
+                    log.warning("COLLISION cannot name %s (no MAVLink collision source for it); such threats "
+                                "are only counted", threat)
+                self.unnamed += 1
+                continue
+            src, threat_id = named
             try:
                 self._packer.collision_send(src, threat_id, mavlink.MAV_COLLISION_ACTION_REPORT, level,
                                             event.time_to_los_s, event.min_vertical_m, event.min_horizontal_m)
