@@ -13,8 +13,8 @@ import numpy as np
 
 from utm_predict import config
 from utm_predict.daemon import Daemon
-from utm_predict.airspace import AircraftClass
-from utm_predict.mavlink.decode import Observation
+from utm_predict.core import AircraftClass
+from utm_predict.core import Observation
 from utm_predict.mavlink.source import open_source
 from utm_predict.predict.registry import load_predictor
 

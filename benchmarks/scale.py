@@ -46,8 +46,8 @@ import numpy as np
 from utm_predict import config
 from utm_predict.daemon import Daemon
 from utm_predict.offline import trajair
-from utm_predict.airspace import AircraftClass
-from utm_predict.mavlink.decode import Observation
+from utm_predict.core import AircraftClass
+from utm_predict.core import Observation
 from utm_predict.predict.base import PAST_STEPS, PastBatch
 from utm_predict.predict.registry import load_predictor
 

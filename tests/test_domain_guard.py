@@ -12,7 +12,7 @@ from utm_predict import config, geo
 from utm_predict.daemon import Daemon
 from utm_predict.predict.base import PastBatch
 from utm_predict.predict.cv import ConstantVelocityPredictor
-from utm_predict.airspace import AircraftClass
+from utm_predict.core import AircraftClass
 from utm_predict.predict.domain import TRAJAIR_KBTP, GuardedPredictor
 from utm_predict.predict.registry import load_predictor
 

@@ -7,7 +7,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from utm_predict import geo
-from utm_predict.airspace import AircraftClass
+from utm_predict.core import AircraftClass
 from utm_predict.mavlink import Decoder, encode_adsb_vehicle, encode_global_position_int
 from utm_predict.rejects import Rejects
 

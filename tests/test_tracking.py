@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from utm_predict import config
-from utm_predict.airspace import AircraftClass, AirspaceRules
-from utm_predict.mavlink.decode import Observation
+from utm_predict.airspace import AirspaceRules
+from utm_predict.core import AircraftClass
+from utm_predict.core import Observation
 from utm_predict.rejects import Rejects
 from utm_predict.tracking import TrackTable
 

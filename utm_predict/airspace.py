@@ -45,11 +45,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
 
 from utm_predict.config import Config, Ground, Identity, Separation
+from utm_predict.core import AircraftClass
 
 # A UAV reporting less than this height above its take-off point, and slower than
 # UAV_STILL_SPEED_MS, sits on its pad: GNSS/baro height noise is about a metre.
@@ -57,28 +57,6 @@ UAV_LANDED_HEIGHT_M = 1.5
 UAV_STILL_SPEED_MS = 0.5
 
 
-class AircraftClass(str, Enum):
-    UAV = "uav"
-    ROTORCRAFT = "rotorcraft"
-    GLIDER = "glider"  # gliders, ultralights, hang gliders, paragliders, parachutists
-    BALLOON = "balloon"  # lighter than air
-    LIGHT = "light"  # ADS-B "light": under 15,500 lb
-    SMALL = "small"  # 15,500 to 75,000 lb
-    LARGE = "large"  # over 75,000 lb, heavy, high vortex, high performance
-    SURFACE = "surface"  # surface vehicles
-    OBSTACLE = "obstacle"  # point obstacles
-    UNKNOWN = "unknown"  # ADS-B without an emitter category: treated as manned
-
-    @property
-    def manned(self) -> bool:
-        return self not in _NOT_MANNED
-
-    @property
-    def hovers(self) -> bool:
-        return self in (AircraftClass.ROTORCRAFT, AircraftClass.BALLOON)
-
-
-_NOT_MANNED = frozenset({AircraftClass.UAV, AircraftClass.SURFACE, AircraftClass.OBSTACLE})
 _ALWAYS_ON_GROUND = frozenset({AircraftClass.SURFACE, AircraftClass.OBSTACLE})
 
 

@@ -33,19 +33,16 @@ import math
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.spatial import cKDTree
 
 from utm_predict import airspace
-from utm_predict.airspace import AircraftClass, AirspaceRules, AirspaceState
+from utm_predict.airspace import AirspaceRules, AirspaceState
+from utm_predict.core import TWIN_SUFFIX, AircraftClass, Observation
 from utm_predict.config import Identity, Tracking
 from utm_predict.rejects import Rejects
-
-if TYPE_CHECKING:
-    from utm_predict.mavlink.decode import Observation
 
 log = logging.getLogger("utm_predict.tracking")
 
@@ -70,7 +67,6 @@ MIN_VELOCITY_BASE_S = 0.5
 # Gated reports consistent with each other for this long, while the track's own reports go on,
 # are a second aircraft under the same id.
 SPLIT_AFTER_S = 2.0
-TWIN_SUFFIX = "~2"
 
 _NO_SECOND = np.iinfo(np.int64).min  # ring slot never written
 
@@ -111,7 +107,7 @@ class Track:
                  "height_above_takeoff_m", "kf", "velocity_known", "time", "own_time", "first_time",
                  "continuous_since", "ring", "ring_second", "gated_first", "gated_last", "reports_in_run")
 
-    def __init__(self, aircraft_id: str, obs: "Observation", kf: KalmanFilter) -> None:
+    def __init__(self, aircraft_id: str, obs: Observation, kf: KalmanFilter) -> None:
         self.aircraft_id = aircraft_id
         self.source = obs.source
         self.aircraft_class = obs.aircraft_class
@@ -217,7 +213,7 @@ class TrackTable:
         self._together_since.clear()
         self._apart.clear()
 
-    def update(self, obs: "Observation") -> bool:
+    def update(self, obs: Observation) -> bool:
         """Fold one report into its aircraft's track; False when it was rejected (and counted) or superseded."""
         position = np.asarray(obs.position, dtype=float)
         velocity = None if obs.velocity is None else np.asarray(obs.velocity, dtype=float)
@@ -445,7 +441,7 @@ class TrackTable:
                      for t in candidates]
         return candidates[int(np.argmin([np.linalg.norm(position - p) for p in predicted]))]
 
-    def _split(self, track: Track, obs: "Observation", position: np.ndarray, velocity: np.ndarray | None) -> None:
+    def _split(self, track: Track, obs: Observation, position: np.ndarray, velocity: np.ndarray | None) -> None:
         """Reports under `track`'s id from two places at once: the gated run becomes a suspect twin."""
         twin_id = track.aircraft_id + TWIN_SUFFIX
         twin = self._track_from_run(twin_id, track, obs, position, velocity)
@@ -459,7 +455,7 @@ class TrackTable:
                     "tracked (%s and %s, suspect) and both are checked for conflicts", track.aircraft_id, apart_m,
                     track.aircraft_id, twin_id)
 
-    def _track_from_run(self, track_id: str, track: Track, obs: "Observation", position: np.ndarray,
+    def _track_from_run(self, track_id: str, track: Track, obs: Observation, position: np.ndarray,
                         velocity: np.ndarray | None) -> Track:
         """A new track at `position`, its velocity from the gated run when the report has none."""
         first_time, first_position = track.gated_first
@@ -472,7 +468,7 @@ class TrackTable:
             started.velocity_known = True
         return started
 
-    def _restart(self, track: Track, obs: "Observation", position: np.ndarray, velocity: np.ndarray | None) -> None:
+    def _restart(self, track: Track, obs: Observation, position: np.ndarray, velocity: np.ndarray | None) -> None:
         first_time = track.gated_first[0]
         restarted = self._track_from_run(track.aircraft_id, track, obs, position, velocity)
         log.info("track %s restarted %.0f m from where it was after %.0f s of gated reports",

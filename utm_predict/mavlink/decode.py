@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from utm_predict import geo
-from utm_predict.airspace import AircraftClass
+from utm_predict.core import AircraftClass, Observation, uav_id
 from utm_predict.mavlink import remote_id
 from utm_predict.mavlink.fields import CDEG, CM_S, DEGE7, MAX_ALTITUDE_M, MAX_SPEED_MS, MIN_ALTITUDE_M, MM
 from utm_predict.rejects import Rejects
@@ -58,39 +57,6 @@ EMITTER_CLASSES = {
 }  # the rest (no information, unassigned, space vehicle) are UNKNOWN
 LANDED_STATES = {mavlink.MAV_LANDED_STATE_ON_GROUND: True, mavlink.MAV_LANDED_STATE_IN_AIR: False,
                  mavlink.MAV_LANDED_STATE_TAKEOFF: False, mavlink.MAV_LANDED_STATE_LANDING: False}
-
-
-def uav_id(system_id: int, link: int) -> str:
-    """A UAV on our link by its system id: "sys7", "sys7@2" on the second link (system ids are per link)."""
-    return f"sys{system_id}" if link == 0 else f"sys{system_id}@{link + 1}"
-
-
-@dataclass(frozen=True, slots=True)
-class Observation:
-    """One position report, in SI units in the daemon's ENU frame.
-
-    aircraft_id: ADS-B traffic by ICAO address as 6 upper-case hex digits
-                 ("A1B2C3"); a UAV reporting GLOBAL_POSITION_INT as "sys<id>" (uav_id);
-                 a Remote ID UAS as "rid:<its UAS id>".
-    time:        when the position was true, Unix seconds: message time, less the
-                 ADS-B receiver's time since it last heard the aircraft (tslc).
-    position:    (3,) metres ENU at the reference; up = altitude MSL − reference elevation.
-    velocity:    (3,) m/s ENU, or None when the message has no valid velocity.
-    source:      "adsb", "own_uav" (GLOBAL_POSITION_INT) or "remote_id".
-    aircraft_class: what the aircraft is.
-    reported_on_ground: the aircraft's own link or Remote ID says it is on the ground.
-    height_above_takeoff_m: height over its take-off point, NaN when not reported.
-    """
-
-    aircraft_id: str
-    time: float
-    position: np.ndarray
-    velocity: np.ndarray | None
-    source: str
-    aircraft_class: AircraftClass
-    callsign: str = ""
-    reported_on_ground: bool = False
-    height_above_takeoff_m: float = math.nan
 
 
 class Decoder:

@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from utm_predict import airspace
-from utm_predict.airspace import AircraftClass, AirspaceRules, AirspaceState
+from utm_predict.airspace import AirspaceRules, AirspaceState
+from utm_predict.core import AircraftClass
 from utm_predict.alerts import AlertEvent
 from utm_predict.config import Config
 from utm_predict.mavlink.decode import Decoder

@@ -36,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from utm_predict import config
-from utm_predict.airspace import AircraftClass, AirspaceRules
+from utm_predict.airspace import AirspaceRules
+from utm_predict.core import AircraftClass
 from utm_predict.config import Ground, Separation
 from utm_predict.predict.base import FUTURE_STEPS, PAST_STEPS
 

@@ -25,7 +25,8 @@ import numpy as np
 from tqdm import tqdm
 
 from utm_predict import geo
-from utm_predict.airspace import AircraftClass, AirspaceRules
+from utm_predict.airspace import AirspaceRules
+from utm_predict.core import AircraftClass
 from utm_predict.config import Config
 from utm_predict.daemon import WIND_MESSAGES, wind_along_model_axes
 from utm_predict.mavlink.decode import Decoder

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from utm_predict import geo
-from utm_predict.airspace import AircraftClass
+from utm_predict.core import AircraftClass
 from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
 from utm_predict.units import FOOT
