@@ -61,7 +61,7 @@ def test_without_a_second_stream_a_real_jump_still_restarts_the_track() -> None:
 def test_a_link_reports_only_the_sources_it_may_carry() -> None:
     cfg = config.load(overrides=["predictor=cv"])
     daemon = Daemon(cfg, load_predictor("cv"), sinks=[])
-    daemon.link_sources = [frozenset({"adsb"}), frozenset({"adsb", "own_uav"})]
+    daemon.ingest.link_sources = [frozenset({"adsb"}), frozenset({"adsb", "own_uav"})]
     frame = geo.Site.from_reference(cfg.reference).local_frame()
     lat, lon, alt = (float(v) for v in frame.to_wgs84([100.0, 0.0, 50.0]))
     uav = PARSER.decode(bytearray(encode_global_position_int(7, lat, lon, alt)))

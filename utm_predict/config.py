@@ -28,6 +28,7 @@ class Reference:
     elevation_m: float
     runway_heading_deg: float  # true bearing of the runway from the threshold at (lat, lon)
     geoid_height_m: float  # WGS84 ellipsoid height of mean sea level at the reference
+    area_radius_km: float  # reports farther from the reference are not this site's traffic
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,8 @@ class Metrics:
 class RateCapsConfig:
     per_link_per_s: float
     per_sender_per_s: float
+    new_ids_per_sender_per_s: float  # aircraft ids a sender may introduce a second, after its burst
+    new_ids_burst: float
 
 
 @dataclass(frozen=True)
@@ -357,6 +360,11 @@ def from_mapping(m: dict[str, Any]) -> Config:
         ))
     lookahead = _number(m["lookahead_s"], "lookahead_s", 0.0, 120.0, low_open=True)
     h, g, t, w = m["hysteresis"], m["ground"], m["tracking"], m["wind"]
+    if (isinstance(t["max_report_age_s"], (int, float)) and isinstance(t["drop_after_s"], (int, float))
+            and not t["max_report_age_s"] < t["drop_after_s"]):
+        # A report older than a track may be silent would start a track only to drop it at once.
+        raise ConfigError(f"config key 'tracking.max_report_age_s' ({t['max_report_age_s']}) must be below "
+                          f"'tracking.drop_after_s' ({t['drop_after_s']})")
     c, mx, web = m["collision_output"], m["metrics"], m["web"]
     for key, section in (("metrics.port", mx), ("web.port", web)):
         port = section["port"]
@@ -369,6 +377,7 @@ def from_mapping(m: dict[str, Any]) -> Config:
             _number(ref["elevation_m"], "reference.elevation_m", -500.0, 9000.0),
             _number(ref["runway_heading_deg"], "reference.runway_heading_deg", 0.0, 360.0),
             _number(ref["geoid_height_m"], "reference.geoid_height_m", -120.0, 100.0),
+            _number(ref["area_radius_km"], "reference.area_radius_km", 0.0, 2000.0, low_open=True),
         ),
         connect=_connections(m["connect"]),
         alerts=_string(m["alerts"], "alerts"),
@@ -414,5 +423,8 @@ def from_mapping(m: dict[str, Any]) -> Config:
         links=_links(m["links"]),
         rate_caps=RateCapsConfig(
             _number(m["rate_caps"]["per_link_per_s"], "rate_caps.per_link_per_s", 1.0),
-            _number(m["rate_caps"]["per_sender_per_s"], "rate_caps.per_sender_per_s", 1.0)),
+            _number(m["rate_caps"]["per_sender_per_s"], "rate_caps.per_sender_per_s", 1.0),
+            _number(m["rate_caps"]["new_ids_per_sender_per_s"], "rate_caps.new_ids_per_sender_per_s", 0.0,
+                    low_open=True),
+            _number(m["rate_caps"]["new_ids_burst"], "rate_caps.new_ids_burst", 1.0)),
     )

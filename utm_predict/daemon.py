@@ -23,14 +23,12 @@ from scipy.ndimage import label
 from utm_predict import geo
 from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.alerts import AlertEvent, AlertManager, JsonlSink, LogSink
-from utm_predict.config import SOURCES, Config
+from utm_predict.config import Config
 from utm_predict.conflict import Conflict, ConflictDetector
+from utm_predict.ingest import Ingest
 from utm_predict.mavlink import collision
-from utm_predict.mavlink.decode import Decoder
-from utm_predict.mavlink.limits import RateCaps
 from utm_predict.mavlink.record import TlogRecorder
 from utm_predict.mavlink.source import MultiLinkSource, open_source
-from utm_predict.mavlink.tlog import MAX_BACKSTEP_S
 from utm_predict.web import WebServer
 from utm_predict.predict.base import PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
@@ -42,7 +40,6 @@ from utm_predict.tracking import TrackTable
 log = logging.getLogger("utm_predict.daemon")
 
 STATUS_INTERVAL_S = 10.0
-WIND_MESSAGES = ("WIND", "WIND_COV")
 # A reference point farther than this from the site a model was trained at is another
 # airfield: the model says nothing about its traffic.
 MODEL_SITE_TOLERANCE_M = 5000.0
@@ -94,12 +91,6 @@ def scenes(now_km: np.ndarray) -> np.ndarray:
     return labels[cell[:, 0], cell[:, 1]].astype(np.int64)
 
 
-def wind_along_model_axes(from_deg: float, speed_ms: float, frame_map: geo.FrameMap) -> np.ndarray:
-    """A wind blowing from `from_deg` (true) as the (x, y) components of its velocity along the model axes."""
-    toward = np.radians(from_deg + 180.0)
-    return frame_map.velocity_to_model(np.array([speed_ms * np.sin(toward), speed_ms * np.cos(toward)]))
-
-
 @dataclass(frozen=True)
 class CyclePrediction:
     """One cycle's aircraft and their predicted futures: what conflict detection reads."""
@@ -142,41 +133,48 @@ class AlertPipeline:
 
 
 class Daemon:
-    """Decode → track → predict → detect → alert, one message at a time."""
+    """Ingest → predict → detect → alert, one message at a time."""
 
     def __init__(self, cfg: Config, predictor: Predictor, sinks: list, clock=None) -> None:
         """`clock`: for a live daemon, the receive-time clock of its source (message time is receive
         time); a cycle that overruns its period then skips the cycles its input has passed."""
         self.cfg = cfg
         self.clock = clock
-        self.rejects = Rejects()
+        self.ingest = Ingest(cfg)
         self.site = geo.Site.from_reference(cfg.reference)
         self.frame = self.site.local_frame()
         model, card = self._usable(predictor)
         # A model sees the traffic in the frame it was trained in; cv in the configured site's.
         self.frame_map = geo.FrameMap.between(self.frame, (card.site if card else self.site).runway_frame())
         self.predictor = GuardedPredictor(model, card.domain if card else None)
-        self.decoder = Decoder.from_config(cfg, self.rejects)
-        self.rules = AirspaceRules.from_config(cfg)
-        self.tracks = TrackTable(cfg.tracking, cfg.identity, self.rules, self.rejects)
         self.pipeline = AlertPipeline(cfg, sinks)
         # Further settings alerting on the same predictions: one replay compares many.
         self.extra_pipelines: list[AlertPipeline] = []
-        self.wind = wind_along_model_axes(cfg.wind.from_deg, cfg.wind.speed_ms, self.frame_map)
         self.rng = np.random.default_rng(cfg.seed)
         self.n_samples = cfg.samples if self.predictor.model.stochastic else 1
         self.next_cycle: float | None = None
         self.now: float | None = None
-        self.messages = Counter()
-        self.aircraft_seen: set[str] = set()
         self.cycle_stats = CycleStats()
         self.predictions = Counter()  # aircraft-cycles predicted, by predictor
-        self.recordings = 1  # a replay's message time jumping back starts another
         # Called after every cycle with (message time, its CyclePrediction or None): the live page.
         self.cycle_listeners: list = []
-        # Per input link (live only): the sources (adsb, own_uav, remote_id) it may report; none set, any.
-        self.link_sources: list[frozenset[str]] = []
-        self.rate_caps = RateCaps(cfg.rate_caps.per_link_per_s, cfg.rate_caps.per_sender_per_s)
+
+    @property
+    def rejects(self) -> Rejects:
+        return self.ingest.rejects
+
+    @property
+    def tracks(self) -> TrackTable:
+        return self.ingest.tracks
+
+    @property
+    def messages(self) -> Counter:
+        return self.ingest.messages
+
+    @property
+    def wind(self) -> np.ndarray:
+        """The wind of the moment as (x, y) m/s along the model axes."""
+        return self.frame_map.velocity_to_model(self.ingest.wind_ms)
 
     def _usable(self, predictor: Predictor):
         """The predictor and its card, or constant velocity where the model was trained at another site."""
@@ -195,30 +193,17 @@ class Daemon:
     def handle(self, time: float, msg, link: int | None = 0) -> None:
         """One message (or None, a heartbeat of the live clock, with link None) at message time
         `time`, from input link number `link` (0-based)."""
+        if self.ingest.starts_recording(time):
+            self._end_recording()
         self.advance(time)
         if msg is None:
             return
         if link is not None:
-            refused = self.rate_caps.refusal(time, link, msg.get_srcSystem())
+            refused = self.ingest.caps.refusal(time, link, msg.get_srcSystem())
             if refused:
                 self.rejects.add(refused, f"link {link}, system {msg.get_srcSystem()}")
                 return
-        kind = msg.get_type()
-        # Ids missing from the dialect count as one type: corrupt input can carry any of 2^24 of them.
-        self.messages["UNKNOWN" if kind.startswith("UNKNOWN_") else kind] += 1
-        if kind in WIND_MESSAGES:
-            wind = self.decoder.wind(msg)
-            if wind is not None:
-                self.wind = self.frame_map.velocity_to_model(wind)
-            return
-        obs = self.decoder.decode(msg, time, link)
-        if obs is None:
-            return
-        if link is not None and link < len(self.link_sources) and obs.source not in self.link_sources[link]:
-            self.rejects.add("source not allowed on link", f"{obs.source} report of {obs.aircraft_id} on link {link}")
-            return
-        if self.tracks.update(obs):
-            self.aircraft_seen.add(self.tracks.track_id(obs.aircraft_id))
+        self.ingest.receive(time, msg, 0 if link is None else link)
         if self.tracks.identity_conflicts:
             self._report_identity_conflicts()
 
@@ -234,8 +219,6 @@ class Daemon:
 
     def advance(self, time: float) -> None:
         """Run every cycle due at or before `time`, before a message of `time` is applied."""
-        if self.now is not None and time < self.now - MAX_BACKSTEP_S:
-            self._new_recording(time)
         if self.now is not None and time < self.now:
             return  # sub-second jitter between links just waits
         self.now = time
@@ -255,15 +238,12 @@ class Daemon:
                     self.cycle_stats.skipped += int(round((due - self.next_cycle) / cycle_s))
                     self.next_cycle = due
 
-    def _new_recording(self, time: float) -> None:
-        """Message time went back (a replay of concatenated recordings): end this one, start afresh."""
-        log.warning("message time jumps back %.1f s: a new recording starts; its tracks and alerts start afresh",
-                    self.now - time)
+    def _end_recording(self) -> None:
+        """Message time went back (a replay of concatenated recordings): the ingest started afresh;
+        the alerts of the recording that ended clear."""
         for pipeline in (self.pipeline, *self.extra_pipelines):
             pipeline.events.update(event.event for event in pipeline.alerts.clear_all(self.now))
-        self.tracks.reset()
         self.now, self.next_cycle = None, None
-        self.recordings += 1
 
     @property
     def alerts(self) -> AlertManager:
@@ -281,8 +261,7 @@ class Daemon:
 
     def predict(self, now: float) -> CyclePrediction | None:
         """Every tracked aircraft's future, or None with fewer than two aircraft (no pair to check)."""
-        self.tracks.prune(now)
-        snapshot = self.tracks.snapshot(now)
+        snapshot = self.ingest.snapshot(now)
         if len(snapshot.ids) < 2:
             return None
         past_km = self.frame_map.to_model(snapshot.positions)
@@ -333,9 +312,10 @@ class Daemon:
             f"messages read: {sum(self.messages.values())} "
             f"({', '.join(f'{k} {v}' for k, v in self.messages.most_common())})",
             f"rejected: {self.rejects.total}" + "".join(f"\n  {reason}: {n}" for reason, n in sorted(self.rejects.counts.items())),
-            f"aircraft tracked: {len(self.aircraft_seen)}"
+            f"aircraft tracked: {self.ingest.aircraft_seen}"
             + (f" ({self.tracks.fusions} fused with another source's track)" if self.tracks.fusions else ""),
-            *([f"recordings: {self.recordings} (message time jumped back)"] if self.recordings > 1 else []),
+            *([f"recordings: {self.ingest.recordings} (message time jumped back)"]
+              if self.ingest.recordings > 1 else []),
             f"cycles: {self.cycle_stats.count} (p50 {self.cycle_stats.percentile_ms(50):.1f} ms, "
             f"p99 {self.cycle_stats.percentile_ms(99):.1f} ms"
             + (f", {self.cycle_stats.overruns} over the {self.cfg.cycle_s:g} s period, "
@@ -374,6 +354,18 @@ class _StopFlag:
             signal.signal(sig, lambda *_: self.event.set())
 
 
+def _start(cfg: Config) -> tuple[Daemon | None, _StopFlag]:
+    """The daemon, or None when a stop was asked while it started (loading a model takes seconds):
+    the signal handlers come first, so that a SIGTERM then is a clean stop, not a traceback."""
+    stop = _StopFlag()
+    stop.install()
+    daemon = build(cfg)
+    if stop.event.is_set():
+        log.warning("stopped during start-up")
+        return None, stop
+    return daemon, stop
+
+
 def _listens_on_every_interface(url: str) -> bool:
     kind, _, rest = url.partition(":")
     return kind in ("udpin", "udp", "tcpin") and rest.rsplit(":", 1)[0] in ("0.0.0.0", "::", "")
@@ -404,9 +396,9 @@ def run_replay(cfg: Config, tlog_path: str, realtime: bool = False, speed: float
         raise FileNotFoundError(f"tlog not found: {tlog_path}")
     if not speed > 0:
         raise ValueError(f"--speed must be positive, got {speed}")
-    daemon = build(cfg)
-    stop = _StopFlag()
-    stop.install()
+    daemon, stop = _start(cfg)
+    if daemon is None:
+        return 0
     source = open_source(tlog_path, daemon.rejects)
     lock = threading.Lock()  # the page and /metrics read between messages
     servers = open_servers(daemon, lock)
@@ -436,13 +428,13 @@ def run_replay(cfg: Config, tlog_path: str, realtime: bool = False, speed: float
 def run_live(cfg: Config, record: str | Path | None = None) -> int:
     """Monitor the configured links; `record`: a folder to write every message received to (hourly tlogs)."""
     recorder = TlogRecorder(record) if record is not None else None
-    daemon = build(cfg)
-    stop = _StopFlag()
-    stop.install()
+    daemon, stop = _start(cfg)
+    if daemon is None:
+        return 0
     source = MultiLinkSource(cfg.connect, daemon.rejects, links=cfg.links)
     if source.live:  # message time is receive time: an overrunning cycle skips what the clock has passed
         daemon.clock = source.now
-    daemon.link_sources = [cfg.links[url].sources if url in cfg.links else frozenset(SOURCES) for url in cfg.connect]
+        daemon.ingest.link_sources = Ingest.link_policy(cfg)
     for url in cfg.connect:
         if _listens_on_every_interface(url):
             log.warning("listening on every network interface (%s): anyone who can reach that port can send "

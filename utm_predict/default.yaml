@@ -15,6 +15,10 @@ reference:
   # Remote ID's geodetic altitude is ellipsoid height: MSL = geodetic - geoid_height_m.
   # About -34 m at KBTP; look yours up for your site (e.g. NGA's EGM96 calculator).
   geoid_height_m: -34.0
+  # Reports farther than this from the reference are rejected ("outside_site_area"): not this
+  # site's traffic, and a flat local frame that far out distorts distances. A receiver network
+  # feed covers a few hundred km.
+  area_radius_km: 300.0
 
 # MAVLink input for `run`: any pymavlink connection string
 # (udpin:HOST:PORT, udpout:..., tcp:HOST:PORT, /dev/ttyUSB0,57600, file.tlog), or a list of
@@ -51,6 +55,11 @@ links: {}
 rate_caps:
   per_link_per_s: 5000
   per_sender_per_s: 1000
+  # New aircraft ids one sender (link, system id) may bring: a receiver coming up hears the whole
+  # sky at once (the burst), then new traffic arrives a few aircraft a minute. Ids beyond it are
+  # skipped and counted ("rate cap: new ids"), so forged addresses cannot churn the track table.
+  new_ids_per_sender_per_s: 10
+  new_ids_burst: 300
 
 # Where alerts go: a JSON-lines file path (appended, flushed per event), or "-" for stdout.
 alerts: "alerts.jsonl"

@@ -74,7 +74,7 @@ class MetricsCollector:
                     [((t.aircraft_id,), now - t.time) for t in sorted(d.tracks, key=lambda t: t.aircraft_id)],
                     ["aircraft"])
         yield counter("aircraft_seen_total", "Distinct aircraft tracked since the start.",
-                      [((), len(d.aircraft_seen))])
+                      [((), d.ingest.aircraft_seen)])
         yield counter("tracks_fused_total", "Tracks found to be one aircraft heard on two sources, and fused.",
                       [((), d.tracks.fusions)])
         yield counter("identity_conflicts_total",

@@ -37,6 +37,8 @@ if TYPE_CHECKING:
 
 MAX_ICAO_ADDRESS = 0xFFFFFF
 MAX_WIND_MS = 100.0
+# No wind field (degrees, m/s) is sane beyond this; it bounds the arithmetic on it too.
+MAX_WIND_FIELD = 1000.0
 
 EMITTER_CLASSES = {
     mavlink.ADSB_EMITTER_TYPE_LIGHT: AircraftClass.LIGHT,
@@ -70,14 +72,17 @@ class Decoder:
     max_report_age_s: ADS-B reports heard longer ago than this (tslc) are rejected.
     min_height_m: reports lower than this height above the reference are rejected.
     geoid_height_m: the geoid undulation at the reference, for Remote ID's geodetic altitude.
+    area_radius_m: reports farther than this horizontally from the reference are rejected.
     """
 
     def __init__(self, frame: geo.LocalFrame, rejects: Rejects, *, max_report_age_s: float = math.inf,
-                 min_height_m: float = -math.inf, geoid_height_m: float = 0.0) -> None:
+                 min_height_m: float = -math.inf, geoid_height_m: float = 0.0,
+                 area_radius_m: float = math.inf) -> None:
         self.frame = frame
         self.rejects = rejects
         self._remote_id = remote_id.RemoteIdDecoder(rejects, geoid_height_m=geoid_height_m)
         self.max_report_age_s = max_report_age_s
+        self.area_radius_m = area_radius_m
         self.min_altitude_m = frame.elevation_m + min_height_m
         self.ignored: Counter[str] = Counter()
         # UAV id → on the ground by its own link: the landed state wins over the armed flag.
@@ -88,17 +93,18 @@ class Decoder:
     def from_config(cls, cfg: "Config", rejects: Rejects) -> "Decoder":
         frame = geo.LocalFrame(cfg.reference.lat, cfg.reference.lon, cfg.reference.elevation_m)
         return cls(frame, rejects, max_report_age_s=cfg.tracking.max_report_age_s,
-                   min_height_m=cfg.tracking.min_height_m, geoid_height_m=cfg.reference.geoid_height_m)
+                   min_height_m=cfg.tracking.min_height_m, geoid_height_m=cfg.reference.geoid_height_m,
+                   area_radius_m=cfg.reference.area_radius_km * 1000.0)
 
     def decode(self, msg, time: float, link: int = 0) -> Observation | None:
         """One message received at `time` on input link number `link` (0-based)."""
         kind = msg.get_type()
         if kind == "ADSB_VEHICLE":
-            return self._adsb_vehicle(msg, time)
+            return self._adsb_vehicle(msg, time, link)
         if kind == "GLOBAL_POSITION_INT":
             return self._global_position_int(msg, time, link)
         if kind in remote_id.MESSAGE_TYPES:
-            return self._remote_id_report(self._remote_id.decode(msg), time)
+            return self._remote_id_report(self._remote_id.decode(msg), time, (link, msg.get_srcSystem()))
         if kind == "HEARTBEAT":
             self._heartbeat(msg, link)
         elif kind == "EXTENDED_SYS_STATE":
@@ -118,19 +124,27 @@ class Decoder:
         """WIND or WIND_COV → (east, north) m/s velocity of the air mass, or None (counted) when unusable.
 
         WIND (ArduPilot) gives the direction the wind comes from; WIND_COV gives
-        the air's velocity in NED, the direction it blows to.
+        the air's velocity in NED, the direction it blows to. Every field is checked before
+        any arithmetic: an infinite direction has no sine.
         """
+        if msg.get_type() == "WIND":
+            fields = (msg.direction, msg.speed)
+        else:
+            fields = (msg.wind_x, msg.wind_y)
+        if not all(math.isfinite(v) and abs(v) <= MAX_WIND_FIELD for v in fields) or abs(fields[1]) > MAX_WIND_MS:
+            self.rejects.add("wind_out_of_range", f"{msg.get_type()}: {fields}")
+            return None
         if msg.get_type() == "WIND":
             toward = math.radians(msg.direction + 180.0)
             east, north = msg.speed * math.sin(toward), msg.speed * math.cos(toward)
         else:
             east, north = msg.wind_y, msg.wind_x
-        if not (math.isfinite(east) and math.isfinite(north)) or math.hypot(east, north) > MAX_WIND_MS:
+        if math.hypot(east, north) > MAX_WIND_MS:
             self.rejects.add("wind_out_of_range", f"{msg.get_type()}: ({east}, {north}) m/s")
             return None
         return np.array([east, north])
 
-    def _adsb_vehicle(self, msg, time: float) -> Observation | None:
+    def _adsb_vehicle(self, msg, time: float, link: int) -> Observation | None:
         flags = msg.flags
         icao = msg.ICAO_address
         if icao > MAX_ICAO_ADDRESS:
@@ -164,7 +178,8 @@ class Decoder:
             callsign = callsign.strip("\x00 ")
         return self._observation(aircraft_id, time - msg.tslc, msg.lat * DEGE7, msg.lon * DEGE7,
                                  msg.altitude * MM, velocity, "adsb",
-                                 EMITTER_CLASSES.get(msg.emitter_type, AircraftClass.UNKNOWN), callsign)
+                                 EMITTER_CLASSES.get(msg.emitter_type, AircraftClass.UNKNOWN), callsign,
+                                 sender=(link, msg.get_srcSystem()))
 
     def _global_position_int(self, msg, time: float, link: int) -> Observation | None:
         # GLOBAL_POSITION_INT velocity is NED: north vx, east vy, down vz.
@@ -172,16 +187,18 @@ class Decoder:
         aircraft_id = uav_id(msg.get_srcSystem(), link)
         return self._observation(aircraft_id, time, msg.lat * DEGE7, msg.lon * DEGE7, msg.alt * MM, velocity,
                                  "own_uav", AircraftClass.UAV, "", self.on_ground_by_link(aircraft_id),
-                                 msg.relative_alt * MM)
+                                 msg.relative_alt * MM, sender=(link, msg.get_srcSystem()))
 
-    def _remote_id_report(self, report: remote_id.RemoteIdReport | None, time: float) -> Observation | None:
+    def _remote_id_report(self, report: remote_id.RemoteIdReport | None, time: float,
+                          sender: tuple[int, int]) -> Observation | None:
         if report is None:
             return None  # a basic id, or a location rejected and counted
         # Every Remote ID aircraft is a UAS, whatever its UA type.
         return self._observation(f"rid:{report.uas_id}", time, report.lat_deg, report.lon_deg, report.alt_msl_m,
                                  report.velocity_enu_ms, "remote_id", AircraftClass.UAV, "",
                                  report.on_ground is True,
-                                 math.nan if report.height_m is None else report.height_m)
+                                 math.nan if report.height_m is None else report.height_m,
+                                 report.horizontal_accuracy_m, sender)
 
     def on_ground_by_link(self, aircraft_id: str) -> bool:
         """What the UAV's own link last said: landed state if it sends one, else disarmed."""
@@ -205,7 +222,8 @@ class Decoder:
     def _observation(self, aircraft_id: str, time: float, lat: float, lon: float, alt_m: float,
                      velocity: tuple[float, float, float] | None, source: str, aircraft_class: AircraftClass,
                      callsign: str, reported_on_ground: bool = False,
-                     height_above_takeoff_m: float = math.nan) -> Observation | None:
+                     height_above_takeoff_m: float = math.nan, horizontal_accuracy_m: float = math.nan,
+                     sender: tuple[int, int] = (0, 0)) -> Observation | None:
         values = (lat, lon, alt_m, *(velocity or ()))
         if not all(math.isfinite(v) for v in values):
             self.rejects.add("non_finite_value", f"{aircraft_id}: {values}")
@@ -231,9 +249,14 @@ class Decoder:
             self.rejects.add("speed_out_of_range", f"{aircraft_id}: {math.hypot(*velocity):.1f} m/s")
             return None
         position = self.frame.to_enu(lat, lon, alt_m)
+        if position[0] * position[0] + position[1] * position[1] > self.area_radius_m * self.area_radius_m:
+            # Far outside the site: not our traffic, and a flat frame that far out is distorted.
+            self.rejects.add("outside_site_area", f"{aircraft_id}: {math.hypot(position[0], position[1]) / 1000:.0f} km "
+                                                  f"from the reference")
+            return None
         position.flags.writeable = False
         if velocity is not None:
             velocity = np.array(velocity)
             velocity.flags.writeable = False
         return Observation(aircraft_id, float(time), position, velocity, source, aircraft_class, callsign,
-                           reported_on_ground, float(height_above_takeoff_m))
+                           reported_on_ground, float(height_above_takeoff_m), float(horizontal_accuracy_m), sender)

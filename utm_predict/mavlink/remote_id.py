@@ -68,6 +68,9 @@ ID_TYPE_PREFERENCE = (*ASCII_ID_TYPES, mavlink.MAV_ODID_ID_TYPE_UTM_ASSIGNED_UUI
                       mavlink.MAV_ODID_ID_TYPE_SPECIFIC_SESSION_ID)
 ON_GROUND = {mavlink.MAV_ODID_STATUS_GROUND: True, mavlink.MAV_ODID_STATUS_AIRBORNE: False,
              mavlink.MAV_ODID_STATUS_EMERGENCY: False}
+# MAV_ODID_HOR_ACC → the bound it declares (95 %), metres; 0 (unknown) is not listed.
+HORIZONTAL_ACCURACY_M = {1: 18520.0, 2: 7408.0, 3: 3704.0, 4: 1852.0, 5: 926.0, 6: 555.6, 7: 185.2, 8: 92.6,
+                         9: 30.0, 10: 10.0, 11: 3.0, 12: 1.0}
 HEIGHT_REFERENCES = (mavlink.MAV_ODID_HEIGHT_REF_OVER_TAKEOFF, mavlink.MAV_ODID_HEIGHT_REF_OVER_GROUND)
 
 
@@ -83,6 +86,7 @@ class RemoteIdReport:
     on_ground:       True for status GROUND, False for AIRBORNE or EMERGENCY, None when undeclared.
     height_m:        metres above height_reference (a MAV_ODID_HEIGHT_REF), both None when unknown.
     timestamp_s:     seconds past the UTC hour of the fix, None when unknown.
+    horizontal_accuracy_m: the declared 95 % horizontal accuracy, NaN when unknown.
     """
 
     uas_id: str
@@ -99,6 +103,7 @@ class RemoteIdReport:
     height_m: float | None
     height_reference: int | None
     timestamp_s: float | None
+    horizontal_accuracy_m: float = math.nan
 
 
 @dataclass(slots=True)
@@ -211,6 +216,7 @@ class RemoteIdDecoder:
             height_m=None if reference is None else height,
             height_reference=reference,
             timestamp_s=None if msg.timestamp == UNKNOWN_TIMESTAMP_S else float(msg.timestamp),
+            horizontal_accuracy_m=HORIZONTAL_ACCURACY_M.get(msg.horizontal_accuracy, math.nan),
         )
 
     def _problem(self, msg: mavlink.MAVLink_message) -> tuple[str, str] | None:

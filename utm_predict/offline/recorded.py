@@ -1,4 +1,4 @@
-"""Recorded tlogs → training windows, through the daemon's own decoding and Kalman tracking.
+"""Recorded tlogs → training windows, through the daemon's own Ingest stage.
 
 The recordings are read as one stream, in the order given (a folder's tlogs
 in name order, which `run --record` makes time order). Every whole second of
@@ -25,16 +25,12 @@ import numpy as np
 from tqdm import tqdm
 
 from utm_predict import geo
-from utm_predict.airspace import AirspaceRules
-from utm_predict.core import AircraftClass
 from utm_predict.config import Config
-from utm_predict.daemon import WIND_MESSAGES, wind_along_model_axes
-from utm_predict.mavlink.decode import Decoder
+from utm_predict.core import AircraftClass
+from utm_predict.ingest import Ingest
 from utm_predict.mavlink.source import open_source
-from utm_predict.mavlink.tlog import MAX_BACKSTEP_S
 from utm_predict.offline.trajair import Windows, windows_from_rows
-from utm_predict.rejects import Rejects
-from utm_predict.tracking import MAX_GAP_S, TrackTable
+from utm_predict.tracking import MAX_GAP_S
 
 log = logging.getLogger(__name__)
 
@@ -76,49 +72,31 @@ class RecordedTraffic:
 
 
 class _RowBuilder:
-    """The daemon's decoder and track table over a message stream, sampled every whole second."""
+    """The daemon's ingest over a message stream, sampled every whole second."""
 
     def __init__(self, cfg: Config, classes: frozenset[AircraftClass]) -> None:
-        site = geo.Site.from_reference(cfg.reference)
-        self.frame_map = geo.FrameMap.between(site.local_frame(), site.runway_frame())
-        self.rejects = Rejects()
-        self.decoder = Decoder.from_config(cfg, self.rejects)
-        self.tracks = TrackTable(cfg.tracking, cfg.identity, AirspaceRules.from_config(cfg), self.rejects)
-        self.default_wind = wind_along_model_axes(cfg.wind.from_deg, cfg.wind.speed_ms, self.frame_map)
-        self.wind = self.default_wind
+        self.ingest = Ingest(cfg)
+        self.rejects = self.ingest.rejects
+        self.tracks = self.ingest.tracks
+        self.frame_map = geo.FrameMap.between(self.ingest.site.local_frame(), self.ingest.site.runway_frame())
         self.classes = classes
         self.codes: dict[str, int] = {}
         self.parts: list[np.ndarray] = []
         self.group = 0
         self.group_day: int | None = None
         self.airspace_empty = True
-        self.now: float | None = None
         self.next_second: int | None = None
         self.messages = 0
         self.seconds = 0
 
     def feed(self, time: float, msg) -> None:
         self.messages += 1
-        if self.now is not None and time < self.now - MAX_BACKSTEP_S:
-            self._new_recording()
-        if self.now is None or time >= self.now:  # a slightly late report is applied, as the daemon does
+        if self.ingest.starts_recording(time):
+            self.next_second = None
+            self.airspace_empty = True
+        if self.ingest.now is None or time >= self.ingest.now:  # a slightly late report is applied, as the daemon does
             self._advance(time)
-            self.now = time
-        kind = msg.get_type()
-        if kind in WIND_MESSAGES:
-            wind = self.decoder.wind(msg)
-            if wind is not None:
-                self.wind = self.frame_map.velocity_to_model(wind)
-            return
-        obs = self.decoder.decode(msg, time, 0)
-        if obs is not None:
-            self.tracks.update(obs)
-
-    def _new_recording(self) -> None:
-        self.tracks.reset()
-        self.wind = self.default_wind
-        self.now = self.next_second = None
-        self.airspace_empty = True
+        self.ingest.receive(time, msg)
 
     def _advance(self, time: float) -> None:
         if self.next_second is None or (len(self.tracks) == 0 and time - self.next_second > 1):
@@ -128,8 +106,7 @@ class _RowBuilder:
             self.next_second += 1
 
     def _sample(self, second: int) -> None:
-        self.tracks.prune(second)
-        snapshot = self.tracks.snapshot(second)
+        snapshot = self.ingest.snapshot(second)
         fresh = np.array([second - self.tracks.track(a).time <= MAX_GAP_S for a in snapshot.ids], dtype=bool)
         keep = fresh & np.array([c in self.classes for c in snapshot.classes], dtype=bool)
         day = second // SECONDS_PER_DAY
@@ -147,7 +124,7 @@ class _RowBuilder:
         part[:, 1] = second - day * SECONDS_PER_DAY
         part[:, 2] = [self._code(a) for a in ids]
         part[:, 3:6] = xyz
-        part[:, 6:8] = self.wind
+        part[:, 6:8] = self.frame_map.velocity_to_model(self.ingest.wind_ms)
         self.parts.append(part)
         self.seconds += 1
 
