@@ -359,6 +359,7 @@ def _start(cfg: Config) -> tuple[Daemon | None, _StopFlag]:
     the signal handlers come first, so that a SIGTERM then is a clean stop, not a traceback."""
     stop = _StopFlag()
     stop.install()
+    log.info("starting: loading the %s predictor", cfg.predictor)
     daemon = build(cfg)
     if stop.event.is_set():
         log.warning("stopped during start-up")

@@ -16,12 +16,18 @@ it is the TrajAir frame of the shipped models.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pymap3d
 
 from utm_predict.units import FOOT
+
+# WGS84 ellipsoid (as pymap3d uses it).
+WGS84_A_M = 6378137.0
+WGS84_E2 = (2.0 - 1.0 / 298.257223563) / 298.257223563
 
 # TrajAir runway frame (shared/data/trajair README): KBTP runway 08 and 26 thresholds.
 KBTP_RWY08 = (40.774548, -79.959237)
@@ -45,11 +51,35 @@ class LocalFrame:
         up = np.asarray(alt_msl_m, dtype=float) - self.elevation_m
         return np.stack(np.broadcast_arrays(east, north, up), axis=-1)
 
+    @cached_property
+    def _reference_ecef(self) -> tuple[float, float, float, float, float, float, float]:
+        """(x0, y0, z0, sin lat0, cos lat0, sin lon0, cos lon0) at the reference elevation."""
+        x, y, z = _ecef(self.lat, self.lon, self.elevation_m)
+        lat, lon = math.radians(self.lat), math.radians(self.lon)
+        return x, y, z, math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+
+    def point_to_enu(self, lat: float, lon: float, alt_msl_m: float) -> np.ndarray:
+        """`to_enu` of one point, with scalar arithmetic: a report is decoded in microseconds."""
+        x0, y0, z0, sin_lat0, cos_lat0, sin_lon0, cos_lon0 = self._reference_ecef
+        x, y, z = _ecef(lat, lon, self.elevation_m)
+        dx, dy, dz = x - x0, y - y0, z - z0
+        east = -sin_lon0 * dx + cos_lon0 * dy
+        north = -sin_lat0 * cos_lon0 * dx - sin_lat0 * sin_lon0 * dy + cos_lat0 * dz
+        return np.array([east, north, alt_msl_m - self.elevation_m])
+
     def to_wgs84(self, enu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(..., 3) ENU metres → (lat deg, lon deg, alt m MSL)."""
         enu = np.asarray(enu, dtype=float)
         lat, lon, _ = pymap3d.enu2geodetic(enu[..., 0], enu[..., 1], 0.0, self.lat, self.lon, self.elevation_m)
         return np.asarray(lat), np.asarray(lon), enu[..., 2] + self.elevation_m
+
+
+def _ecef(lat_deg: float, lon_deg: float, height_m: float) -> tuple[float, float, float]:
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    sin_lat, cos_lat = math.sin(lat), math.cos(lat)
+    n = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * sin_lat * sin_lat)
+    return ((n + height_m) * cos_lat * math.cos(lon), (n + height_m) * cos_lat * math.sin(lon),
+            (n * (1.0 - WGS84_E2) + height_m) * sin_lat)
 
 
 @dataclass(frozen=True)

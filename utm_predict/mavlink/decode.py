@@ -248,7 +248,7 @@ class Decoder:
         if velocity is not None and math.hypot(*velocity) > MAX_SPEED_MS:
             self.rejects.add("speed_out_of_range", f"{aircraft_id}: {math.hypot(*velocity):.1f} m/s")
             return None
-        position = self.frame.to_enu(lat, lon, alt_m)
+        position = self.frame.point_to_enu(lat, lon, alt_m)
         if position[0] * position[0] + position[1] * position[1] > self.area_radius_m * self.area_radius_m:
             # Far outside the site: not our traffic, and a flat frame that far out is distorted.
             self.rejects.add("outside_site_area", f"{aircraft_id}: {math.hypot(position[0], position[1]) / 1000:.0f} km "
