@@ -112,6 +112,32 @@ def test_jsonl_record_has_the_documented_keys_in_order(tmp_path) -> None:
     manager.close(T0 + 13.0)
 
 
+def _clear_reason(tracked_at_clear: dict) -> str:
+    """Raise at once, then no conflict for the hold time while `tracked_at_clear` are the tracked aircraft."""
+    manager = _manager()
+    manager.update(T0, [_conflict(0.7)], {"A1B2C3": "cv", "sys1": "cv"})
+    events = [e for k in range(1, 7) for e in manager.update(T0 + k, [], tracked_at_clear)]
+    (cleared,) = events
+    assert cleared.event == "cleared"
+    return cleared.to_dict()["reason"]
+
+
+def test_cleared_events_say_why() -> None:
+    assert _clear_reason({"A1B2C3": "cv", "sys1": "cv"}) == "resolved"
+    assert _clear_reason({"A1B2C3": "cv"}) == "aircraft lost"
+    assert _clear_reason({}) == "aircraft lost"  # fewer than two aircraft: the daemon predicts nothing
+    manager = _manager()
+    manager.update(T0, [_conflict(0.7)], lambda a: "cv")
+    (cleared,) = manager.clear_all(T0 + 1)
+    assert cleared.to_dict()["reason"] == "new recording"
+
+
+def test_only_cleared_records_carry_a_reason() -> None:
+    sink = MemorySink()
+    _run(_manager(sink), [0.7] + [None] * 6)
+    assert [("reason" in e.to_dict(), e.event) for e in sink.events] == [(False, "raised"), (True, "cleared")]
+
+
 def test_jsonl_to_stdout(capsys) -> None:
     manager = _manager(JsonlSink("-"))
     manager.update(T0, [_conflict(0.3)], lambda a: "cv")

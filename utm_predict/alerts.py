@@ -9,6 +9,11 @@ after the pair has stayed below for `hysteresis.clear_after_s`. Clearing also
 needs the first level's probability to fall under its threshold times
 `clear_probability_factor`, so a pair hovering at a threshold keeps one alert
 instead of flapping.
+
+A cleared event says why (`reason`): `resolved` (the pair no longer meets the
+clearing threshold), `aircraft lost` (one of the two is no longer tracked),
+`new recording` (a replay's message time jumped back) or `restart` (an alert
+an earlier run left open in the alerts file, see `JsonlSink`).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -35,39 +41,44 @@ class AlertEvent:
     level the alert is at (of the first level for a cleared alert). time_to_los_s: the
     median first-loss second over the sample pairs that lose separation;
     earliest_time_to_los_s: the earliest. classes: the two aircraft's classes, in the
-    order of `aircraft`.
+    order of `aircraft`. reason: why a cleared alert cleared (None for the other events).
+    A `restart` clear has no figures (None): the pair was not predicted by this run.
     """
 
     time: float  # message time, Unix s
     event: str  # raised | updated | cleared
     level: str
     aircraft: tuple[str, str]  # sorted
-    probability: float
-    time_to_los_s: float
-    earliest_time_to_los_s: float
-    min_horizontal_m: float
-    min_vertical_m: float
+    probability: float | None
+    time_to_los_s: float | None
+    earliest_time_to_los_s: float | None
+    min_horizontal_m: float | None
+    min_vertical_m: float | None
     predictor: str
-    current_los: bool
+    current_los: bool | None
     alert_id: str
     classes: tuple[str, str]
+    reason: str | None = None  # resolved | aircraft lost | new recording | restart
 
     def to_dict(self) -> dict:
-        return {
+        record = {
             "time": self.time,
             "event": self.event,
             "level": self.level,
             "aircraft": list(self.aircraft),
-            "probability": round(self.probability, 3),
+            "probability": _rounded(self.probability, 3),
             "time_to_los_s": self.time_to_los_s,
             "earliest_time_to_los_s": self.earliest_time_to_los_s,
-            "min_horizontal_m": round(self.min_horizontal_m, 1),
-            "min_vertical_m": round(self.min_vertical_m, 1),
+            "min_horizontal_m": _rounded(self.min_horizontal_m, 1),
+            "min_vertical_m": _rounded(self.min_vertical_m, 1),
             "predictor": self.predictor,
             "current_los": self.current_los,
             "alert_id": self.alert_id,
             "classes": list(self.classes),
         }
+        if self.event == "cleared":
+            record["reason"] = self.reason
+        return record
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict())
@@ -93,12 +104,61 @@ class MemorySink:
         self.closed = True
 
 
+def _rounded(value: float | None, digits: int) -> float | None:
+    return None if value is None else round(value, digits)
+
+
+# Longer lines than this are no record of ours; they are read in pieces, so memory stays bounded.
+MAX_LINE_BYTES = 1 << 16
+
+
 class JsonlSink:
-    """One JSON object per line, appended and flushed per event ("-" is stdout)."""
+    """One JSON object per line, appended and flushed per event ("-" is stdout).
+
+    An existing file is read once, line by line, when the sink opens. If its last
+    line is torn (a power cut mid-write left no newline), the sink starts on a fresh
+    line, so the torn record stays one unreadable line and the next is whole. The
+    alerts it shows still open (raised or updated, with no later cleared of the
+    same `alert_id` and pair) are closed by `close_open_alerts` with a `cleared` line whose
+    `reason` is `restart`: same alert_id, aircraft, level, predictor and classes,
+    and null figures (probability, times to loss, distances, current_los). Lines
+    that are not JSON, or not alert records, are skipped.
+
+    The restart clears are written at this run's first cycle, with its message
+    time, before that cycle's events (the manager calls `close_open_alerts`): the
+    time the daemon that closes them started watching, on the file's own clock. So
+    an operator reads the earlier alert as open until the restart, and a conflict
+    that still holds is raised again after its restart clear. A replay into a file
+    of later alerts writes them at the replay's own, earlier, message time. A run
+    that stops before its first cycle closes nothing; the next one does.
+    """
 
     def __init__(self, path: str) -> None:
         self.path = path
+        self._open_alerts: dict[tuple, dict] = {}
+        torn = False
+        if path != "-" and os.path.isfile(path):  # never read a pipe or a device: it may be our own output
+            self._open_alerts, torn, unreadable = _scan(path)
+            if unreadable:
+                log.warning("alerts file %s: skipped %d unreadable line(s)", path, unreadable)
         self._file = sys.stdout if path == "-" else open(path, "a", encoding="utf-8")
+        if torn:
+            log.warning("alerts file %s: its last line is torn (no newline); continuing on a fresh line", path)
+            self._file.write("\n")
+            self._file.flush()
+
+    def close_open_alerts(self, now: float) -> None:
+        """Write the restart clears of the alerts the file left open, at message time `now`.
+
+        Only the first call writes anything."""
+        for record in self._open_alerts.values():
+            self.emit(AlertEvent(now, "cleared", record["level"], tuple(record["aircraft"]), None, None, None, None,
+                                 None, record.get("predictor"), None, record["alert_id"],
+                                 tuple(record.get("classes") or ("unknown", "unknown")), "restart"))
+        if self._open_alerts:
+            log.info("alerts file %s: closed %d alert(s) an earlier run left open (reason restart)",
+                     self.path, len(self._open_alerts))
+        self._open_alerts = {}
 
     def emit(self, event: AlertEvent) -> None:
         self._file.write(event.to_json() + "\n")
@@ -116,6 +176,52 @@ class JsonlSink:
             self._file.close()
 
 
+def _scan(path: str) -> tuple[dict[tuple, dict], bool, int]:
+    """One streaming pass over an alerts file: (the latest record of each open alert, by alert_id and
+    pair, whether the last line is torn, how many alert lines could not be read).
+
+    The pair is part of the key: 32-bit alert ids of different pairs collide in a file of many alerts."""
+    open_alerts: dict[tuple, dict] = {}
+    unreadable = 0
+    at_line_start = True
+    with open(path, "rb") as f:
+        while piece := f.readline(MAX_LINE_BYTES):
+            whole_line, at_line_start = at_line_start, piece.endswith(b"\n")
+            if not whole_line or b'"alert_id"' not in piece:  # the rest of a long line; other notices
+                continue
+            # json.loads guesses the encoding of bytes, slowly; a byte that is not UTF-8 is replaced.
+            record = _alert_record(piece.decode("utf-8", "replace"))
+            if record is None:
+                unreadable += 1
+                continue
+            key = record["alert_id"], tuple(record["aircraft"])
+            if record["event"] == "cleared":
+                open_alerts.pop(key, None)
+            elif record["event"] in ("raised", "updated"):
+                open_alerts[key] = record
+    return open_alerts, not at_line_start, unreadable
+
+
+def _alert_record(line: str) -> dict | None:
+    """The alert record on `line`, or None when it is not one (torn, glued, edited by hand).
+
+    A raised or updated record must also name its level: its restart clear repeats it."""
+    try:
+        record = json.loads(line)
+    except (ValueError, RecursionError):  # not JSON, or nested beyond the parser
+        return None
+    if not isinstance(record, dict):
+        return None
+    aircraft, classes = record.get("aircraft"), record.get("classes")
+    if not (isinstance(record.get("alert_id"), str) and isinstance(record.get("event"), str)
+            and isinstance(aircraft, list) and len(aircraft) == 2 and all(isinstance(a, str) for a in aircraft)):
+        return None
+    if record["event"] != "cleared" and not (isinstance(record.get("level"), str) and (
+            classes is None or (isinstance(classes, list) and len(classes) == 2))):
+        return None
+    return record
+
+
 class LogSink:
     """One log record per event: WARNING for raised and updated, INFO for cleared."""
 
@@ -127,7 +233,8 @@ class LogSink:
         self.logger.log(
             logging.INFO if event.event == "cleared" else logging.WARNING,
             "conflict %s %s: %s (%s)–%s (%s) p=%.2f, %s, closest %.0f m / %.0f m (%s, %s)",
-            event.level, event.event, a, event.classes[0], b, event.classes[1], event.probability,
+            event.level, event.event + (f" ({event.reason})" if event.reason else ""),
+            a, event.classes[0], b, event.classes[1], event.probability,
             "separation lost now" if event.current_los else
             f"loss in {event.time_to_los_s:.0f} s (earliest {event.earliest_time_to_los_s:.0f} s)",
             event.min_horizontal_m, event.min_vertical_m, event.predictor, event.alert_id)
@@ -163,6 +270,7 @@ class AlertManager:
         self._first_horizon_s = levels[0].max_time_to_los_s
         self._alerts: dict[tuple[str, str], _Alert] = {}
         self._qualifying_since: dict[tuple[str, str], float] = {}  # pairs without an alert yet
+        self._started = False
 
     @property
     def active(self) -> dict[tuple[str, str], str]:
@@ -185,7 +293,17 @@ class AlertManager:
         """Advance every pair's alert to `now`; emits and returns the events, sorted by pair.
 
         predictor_of: aircraft id → the predictor of its samples; class_of: aircraft id → its class.
+        A Mapping predictor_of names every aircraft tracked now: an alert clearing while one of its
+        aircraft is missing from it clears as `aircraft lost` (a callable cannot tell: `resolved`).
+        The first call has every sink that has `close_open_alerts` (JsonlSink) close the alerts an
+        earlier run left open, at `now`, before any event of its own.
         """
+        if not self._started:
+            self._started = True
+            for sink in self.sinks:
+                if hasattr(sink, "close_open_alerts"):
+                    sink.close_open_alerts(now)
+        tracked = predictor_of if isinstance(predictor_of, Mapping) else None
         name_of = predictor_of.__getitem__ if isinstance(predictor_of, Mapping) else predictor_of
         class_of = class_of or {}
         current = {c.aircraft: c for c in conflicts}
@@ -215,7 +333,9 @@ class AlertManager:
                 alert.released_since = now if alert.released_since is None else alert.released_since
                 if now - alert.released_since >= hold:
                     del self._alerts[pair]
-                    self._emit(events, now, "cleared", alert, cleared_by=conflict)
+                    lost = tracked is not None and not (pair[0] in tracked and pair[1] in tracked)
+                    self._emit(events, now, "cleared", alert, cleared_by=conflict,
+                               reason="aircraft lost" if lost else "resolved")
                     continue
             else:
                 alert.released_since = None
@@ -234,10 +354,11 @@ class AlertManager:
         return events
 
     def clear_all(self, now: float) -> list[AlertEvent]:
-        """Clear every live alert at once (the input they were about has ended); returns the events."""
+        """Clear every live alert at once (a replay's message time jumped back: the recording they were
+        about has ended); returns the events."""
         events = []
         for pair in sorted(self._alerts):
-            self._emit(events, now, "cleared", self._alerts.pop(pair))
+            self._emit(events, now, "cleared", self._alerts.pop(pair), reason="new recording")
         self._qualifying_since.clear()
         return events
 
@@ -249,7 +370,7 @@ class AlertManager:
             sink.close()
 
     def _emit(self, events: list[AlertEvent], now: float, kind: str, alert: _Alert,
-              cleared_by: Conflict | None = None) -> None:
+              cleared_by: Conflict | None = None, reason: str | None = None) -> None:
         """Hand the event to every sink as soon as it happens, and collect it.
 
         A cleared alert reports the pair as it is now (`cleared_by`, None when no loss is
@@ -264,7 +385,7 @@ class AlertManager:
             current_los = c.current_los
         event = AlertEvent(now, kind, self.levels[alert.level].name, c.aircraft, probability, c.time_to_los_s,
                            c.earliest_time_to_los_s, c.min_horizontal_m, c.min_vertical_m, alert.predictor,
-                           current_los, alert.alert_id, alert.classes)
+                           current_los, alert.alert_id, alert.classes, reason)
         for sink in self.sinks:
             sink.emit(event)
         events.append(event)
