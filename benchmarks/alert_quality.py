@@ -75,7 +75,7 @@ def replay(cfg: config.Config, variants: list[Variant], tlog: Path) -> tuple[flo
     for variant, sink in zip(variants[1:], sinks[1:]):
         daemon.add_alert_settings(variant.apply(cfg), [sink])
     started = time.perf_counter()
-    with open_source(str(tlog), daemon.rejects) as source:
+    with open_source(str(tlog), daemon.rejects, caps=daemon.ingest.caps) as source:
         for t, msg in source:
             daemon.handle(t, msg)
     daemon.finish()

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def replay_throughput(tlog: Path, cfg: config.Config) -> tuple[int, float, float]:
     """(messages, seconds of wall time, seconds of message time) for a replay of `tlog`."""
     daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[])
-    source = open_source(str(tlog), daemon.rejects)
+    source = open_source(str(tlog), daemon.rejects, caps=daemon.ingest.caps)
     first = last = None
     started = time.perf_counter()
     for t, msg in source:

@@ -169,6 +169,46 @@ def test_live_udp_counts_corruption_yields_receive_times_and_ticks():
     assert rejects.counts == {"crc": 1, "bad_data": 2}
 
 
+def test_an_empty_datagram_is_nothing_and_does_not_take_the_link_down(caplog):
+    port = free_udp_port()
+    rejects = Rejects()
+    with open_source(f"udpin:127.0.0.1:{port}", rejects) as source, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        for datagram in (b"", packets(1)[0], b"", packets(2)[1]):
+            sender.sendto(datagram, ("127.0.0.1", port))
+        got = []
+        for _, msg in source:
+            assert msg is not None, f"only {got} came"
+            got.append(msg.ICAO_address)
+            if len(got) == 2:
+                break
+    assert got == [1, 2] and rejects.total == 0
+    assert not [r for r in caplog.records if "failed" in r.getMessage()]
+
+
+def test_a_stream_is_framed_across_reads_and_garbage_between_packets_is_counted():
+    good = packets(3)
+    rejects = Rejects()
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(1)
+        with open_source(f"tcp:127.0.0.1:{server.getsockname()[1]}", rejects) as source:
+            peer, _ = server.accept()
+            with peer:
+                # Pieces apart in time, so that each packet is read in more than one chunk.
+                for piece in (good[0][:7], good[0][7:] + b"\x00garbage" + good[1][:2], good[1][2:], good[2]):
+                    peer.sendall(piece)
+                    time.sleep(0.05)
+                got = []
+                for _, msg in source:
+                    assert msg is not None, f"only {got} came"
+                    got.append(msg.ICAO_address)
+                    if len(got) == 3:
+                        break
+    assert got == [1, 2, 3]
+    assert rejects.counts == {"bad_data": 1}
+
+
 def test_udp_listener_remembers_a_bounded_number_of_senders():
     # Every new source address would otherwise be kept, and sent to, forever.
     port = free_udp_port()

@@ -140,7 +140,7 @@ def test_reads_past_the_queue_bound_are_dropped_and_counted():
             sender.sendto(packet(icao), ("127.0.0.1", port))
         # Nothing is taken off the queue until iteration starts: let the reader thread read all 30.
         deadline = time.monotonic() + 5.0
-        while source._dropped[0] < 28 and time.monotonic() < deadline:
+        while source.links[0].refused._counts.get("input_overflow", [0])[0] < 28 and time.monotonic() < deadline:
             time.sleep(0.01)
         items = iter(source)
         got, _ = receive(items, 2)

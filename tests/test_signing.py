@@ -14,12 +14,16 @@ from utm_predict import config
 from utm_predict.alerts import AlertEvent
 from utm_predict.config import Link
 from utm_predict.mavlink.collision import CollisionSink
-from utm_predict.mavlink.signing import link_signing
+from utm_predict.mavlink.signing import link_signing, signing_timestamp
 from utm_predict.mavlink.source import MultiLinkSource
 from utm_predict.rejects import Rejects
 from tests.test_live_udp import _free_udp_port
 
 KEY = hashlib.sha256(b"correct horse battery staple").digest()
+WRONG_KEY = hashlib.sha256(b"a forger's guess").digest()
+YEAR_S = 365 * 86400.0
+# Ticks (one each TICK_S) to wait for an expected message before a test gives up.
+PATIENCE_TICKS = 20
 
 
 def _key_file(tmp_path, text="correct horse battery staple", mode=0o600):
@@ -32,7 +36,7 @@ def _key_file(tmp_path, text="correct horse battery staple", mode=0o600):
 def _packer(key: bytes | None, system_id: int = 1) -> mavlink.MAVLink:
     packer = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=1)
     if key is not None:
-        packer.signing = link_signing(key, require_signed=True, link_id=3)
+        packer.signing = link_signing(key, link_id=3)
     return packer
 
 
@@ -66,12 +70,13 @@ def test_a_key_file_others_can_read_is_refused_naming_it(tmp_path) -> None:
 
 
 @contextlib.contextmanager
-def _signed_link(require_signed: bool):
+def _signed_link(require_signed: bool, max_future_s: float = 60.0):
     """A live UDP link signed with KEY, its rejects, and a socket sending to it (and hearing back)."""
     port = _free_udp_port()
     url = f"udpin:127.0.0.1:{port}"
     rejects = Rejects()
-    source = MultiLinkSource([url], rejects, links={url: Link(frozenset({"adsb"}), KEY, require_signed)})
+    source = MultiLinkSource([url], rejects,
+                             links={url: Link(frozenset({"adsb"}), KEY, require_signed, max_future_s)})
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sender.settimeout(5)
     sender.connect(("127.0.0.1", port))
@@ -117,3 +122,101 @@ def test_without_require_signed_unsigned_packets_pass_and_bad_signatures_do_not(
         got = _receive(source, 2.0)
         assert sorted(m.ICAO_address for m in got) == [0xA00001, 0xB00001]
         assert rejects.counts["bad signature"] == 1 and "unsigned packet" not in rejects.counts
+
+
+def _at(packer: mavlink.MAVLink, time_s: float, link_id: int = 3) -> mavlink.MAVLink:
+    """`packer`, set to sign its next packet with the timestamp of Unix time `time_s` on `link_id`."""
+    packer.signing.timestamp = signing_timestamp(time_s)
+    packer.signing.link_id = link_id
+    return packer
+
+
+def _through(source: MultiLinkSource, last_icao: int) -> list[int]:
+    """The ICAO addresses the source yields up to and including `last_icao`."""
+    got, ticks = [], 0
+    for _, msg, _ in source:
+        if msg is None:
+            ticks += 1
+            assert ticks <= PATIENCE_TICKS, f"{last_icao:06X} never came; got {[f'{a:06X}' for a in got]}"
+            continue
+        got.append(msg.ICAO_address)
+        if msg.ICAO_address == last_icao:
+            return got
+
+
+@pytest.mark.parametrize("forger_key, reason", [(WRONG_KEY, "bad signature"), (KEY, "signature from the future")])
+def test_a_packet_a_year_ahead_under_the_real_ids_does_not_lock_out_the_real_sender(forger_key, reason) -> None:
+    # The forger copies the real sender's link id, system id and component id; once with a
+    # wrong key (anyone can), once correctly signed (a leaked recording cannot be re-signed, but
+    # a sender with a clock set a year ahead does the same). Neither moves the stream's timestamp.
+    with _signed_link(require_signed=True) as (source, rejects, sender):
+        real = _packer(KEY)
+        sender.send(_adsb(real, 0xA00001))
+        assert _through(source, 0xA00001) == [0xA00001]
+        sender.send(_adsb(_at(_packer(forger_key), time.time() + YEAR_S), 0xBAD001))
+        for icao in (0xA00002, 0xA00003):
+            sender.send(_adsb(real, icao))
+        assert _through(source, 0xA00003) == [0xA00002, 0xA00003]
+    assert rejects.counts == {reason: 1}
+
+
+def test_forged_packets_sprayed_over_every_link_id_change_nothing() -> None:
+    with _signed_link(require_signed=True) as (source, rejects, sender):
+        real = _packer(KEY)
+        sender.send(_adsb(real, 0xA00001))
+        assert _through(source, 0xA00001) == [0xA00001]
+        forger = _packer(WRONG_KEY)
+        for link_id in range(256):
+            # The wall clock, and a year ahead: either would lock a stream if it were stored.
+            sender.send(_adsb(_at(forger, time.time(), link_id), 0xBAD000 + link_id))
+            sender.send(_adsb(_at(forger, time.time() + YEAR_S, link_id), 0xBAD100 + link_id))
+        for icao in (0xA00002, 0xA00003):
+            sender.send(_adsb(real, icao))
+        assert _through(source, 0xA00003) == [0xA00002, 0xA00003]
+    assert rejects.counts == {"bad signature": 512}
+
+
+def test_the_future_margin_is_set_per_link_and_a_refused_packet_moves_no_stream() -> None:
+    with _signed_link(require_signed=True, max_future_s=10.0) as (source, rejects, sender):
+        signer = _packer(KEY)
+        sender.send(_adsb(_at(signer, time.time() + 60.0), 0xF00001))  # beyond the margin
+        sender.send(_adsb(_at(signer, time.time() + 5.0), 0xA00001))  # within it
+        sender.send(_adsb(_at(signer, time.time() + 6.0), 0xA00002))
+        assert _through(source, 0xA00002) == [0xA00001, 0xA00002]
+        assert rejects.counts == {"signature from the future": 1}
+
+
+def test_old_signed_packets_are_replays_even_on_a_stream_not_heard_before() -> None:
+    # Recorded before a restart, sent again: a stream the receiver has not heard yet may be at
+    # most a minute behind its clock, as the signing spec says.
+    with _signed_link(require_signed=True) as (source, rejects, sender):
+        signer = _packer(KEY)
+        sender.send(_adsb(_at(signer, time.time() - 120.0, link_id=7), 0xBAD001))
+        sender.send(_adsb(_at(signer, time.time() - 30.0, link_id=8), 0xA00001))
+        sender.send(_adsb(_at(signer, time.time() - 31.0, link_id=8), 0xBAD002))  # behind its own stream
+        sender.send(_adsb(_at(signer, time.time(), link_id=8), 0xA00002))
+        assert _through(source, 0xA00002) == [0xA00001, 0xA00002]
+        assert rejects.counts == {"signature replayed": 2}
+
+
+def test_a_signed_packet_damaged_on_the_way_is_a_crc_error_not_a_forgery() -> None:
+    with _signed_link(require_signed=True) as (source, rejects, sender):
+        damaged = bytearray(_adsb(_packer(KEY), 0xBAD001))
+        damaged[20] ^= 0x10
+        sender.send(bytes(damaged))
+        sender.send(_adsb(_packer(KEY), 0xA00001))
+        assert _through(source, 0xA00001) == [0xA00001]
+        assert rejects.counts == {"crc": 1}
+
+
+def test_max_future_s_is_read_per_link(tmp_path) -> None:
+    key = _key_file(tmp_path)
+    settings = tmp_path / "site.yaml"
+    settings.write_text(f'links:\n  "udpin:127.0.0.1:14550": {{signing_key: "{key}", max_future_s: 5}}\n'
+                        f'  "udpin:127.0.0.1:14551": {{signing_key: "{key}"}}\n')
+    links = config.load(settings).links
+    assert links["udpin:127.0.0.1:14550"].max_future_s == 5.0
+    assert links["udpin:127.0.0.1:14551"].max_future_s == 60.0
+    settings.write_text(f'links:\n  "udpin:127.0.0.1:14550": {{signing_key: "{key}", max_future_s: -1}}\n')
+    with pytest.raises(config.ConfigError, match="max_future_s"):
+        config.load(settings)

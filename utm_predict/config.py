@@ -66,6 +66,8 @@ class Identity:
     fuse_vertical_m: float
     fuse_speed_ms: float
     fuse_after_s: float
+    # 95 % horizontal position error of a report that declares none, by source (adsb, own_uav, remote_id)
+    default_accuracy_m: dict[str, float]
 
 
 @dataclass(frozen=True)
@@ -74,7 +76,7 @@ class Tracking:
     gate_speed_ms: float
     max_report_age_s: float
     min_height_m: float
-    max_aircraft: int  # tracks at once; beyond it the aircraft farthest from the reference give way
+    max_aircraft: int  # tracks at once; beyond it new, unconfirmed or grounded tracks give way (airspace rule 6)
     measurement_noise_horizontal_m: float
     measurement_noise_vertical_m: float
     process_noise_horizontal_ms2: float
@@ -123,6 +125,8 @@ class Link:
     sources: frozenset[str]
     signing_key: bytes | None = field(default=None, repr=False)  # the secret, read from the key file
     require_signed: bool = False
+    # How far ahead of this machine's clock a signed packet's timestamp may be (signing.MAX_FUTURE_S).
+    max_future_s: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -279,9 +283,10 @@ def _links(value: Any) -> dict[str, Link]:
     links = {}
     for url, settings in value.items():
         key = f"links[{url!r}]"
-        if not isinstance(settings, dict) or set(settings) - {"sources", "signing_key", "require_signed"}:
+        if not isinstance(settings, dict) or set(settings) - {"sources", "signing_key", "require_signed",
+                                                              "max_future_s"}:
             raise ConfigError(f"config key {key} must be a mapping of sources, signing_key, require_signed, "
-                              f"got {settings!r}")
+                              f"max_future_s, got {settings!r}")
         sources = settings.get("sources", list(SOURCES))
         if not isinstance(sources, list) or not sources or set(sources) - set(SOURCES):
             raise ConfigError(f"config key {key}.sources must be a non-empty list of {', '.join(SOURCES)}, "
@@ -296,7 +301,8 @@ def _links(value: Any) -> dict[str, Link]:
             secret = None if key_file is None else read_key(_string(key_file, f"{key}.signing_key"))
         except ValueError as exc:
             raise ConfigError(f"config key {key}.signing_key: {exc}") from None
-        links[_string(url, key)] = Link(frozenset(sources), secret, require)
+        max_future_s = _number(settings.get("max_future_s", Link.max_future_s), f"{key}.max_future_s", 0.0)
+        links[_string(url, key)] = Link(frozenset(sources), secret, require, max_future_s)
     return links
 
 
@@ -314,6 +320,10 @@ def _identity(m: dict[str, Any]) -> Identity:
     if len(set(folded)) != len(folded) or set(folded) & {a for a, _ in same}:
         raise ConfigError("config key 'identity.same_aircraft': an id may be folded into one other id only, "
                           "and a kept id cannot itself be folded")
+    accuracy = m["default_accuracy_m"]
+    if not isinstance(accuracy, dict) or set(accuracy) != set(SOURCES):
+        raise ConfigError(f"config key 'identity.default_accuracy_m' must give metres for each of "
+                          f"{', '.join(SOURCES)}, got {accuracy!r}")
     return Identity(
         tuple(same),
         _boolean(m["auto_fuse"], "identity.auto_fuse"),
@@ -321,6 +331,8 @@ def _identity(m: dict[str, Any]) -> Identity:
         _number(m["fuse_vertical_m"], "identity.fuse_vertical_m", 0.0),
         _number(m["fuse_speed_ms"], "identity.fuse_speed_ms", 0.0),
         _number(m["fuse_after_s"], "identity.fuse_after_s", 0.0),
+        {source: _number(accuracy[source], f"identity.default_accuracy_m.{source}", 0.0, low_open=True)
+         for source in SOURCES},
     )
 
 

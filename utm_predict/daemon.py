@@ -198,11 +198,6 @@ class Daemon:
         self.advance(time)
         if msg is None:
             return
-        if link is not None:
-            refused = self.ingest.caps.refusal(time, link, msg.get_srcSystem())
-            if refused:
-                self.rejects.add(refused, f"link {link}, system {msg.get_srcSystem()}")
-                return
         self.ingest.receive(time, msg, 0 if link is None else link)
         if self.tracks.identity_conflicts:
             self._report_identity_conflicts()
@@ -400,7 +395,7 @@ def run_replay(cfg: Config, tlog_path: str, realtime: bool = False, speed: float
     daemon, stop = _start(cfg)
     if daemon is None:
         return 0
-    source = open_source(tlog_path, daemon.rejects)
+    source = open_source(tlog_path, daemon.rejects, caps=daemon.ingest.caps)
     lock = threading.Lock()  # the page and /metrics read between messages
     servers = open_servers(daemon, lock)
     first_msg_time = first_wall = None
@@ -432,7 +427,7 @@ def run_live(cfg: Config, record: str | Path | None = None) -> int:
     daemon, stop = _start(cfg)
     if daemon is None:
         return 0
-    source = MultiLinkSource(cfg.connect, daemon.rejects, links=cfg.links)
+    source = MultiLinkSource(cfg.connect, daemon.rejects, links=cfg.links, caps=daemon.ingest.caps)
     if source.live:  # message time is receive time: an overrunning cycle skips what the clock has passed
         daemon.clock = source.now
         daemon.ingest.link_sources = Ingest.link_policy(cfg)

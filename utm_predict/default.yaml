@@ -39,7 +39,11 @@ connect: "udpin:127.0.0.1:14550"
 #   COLLISION output on the link is signed with it.
 # - require_signed: true takes only packets signed with that key; the rest are rejected as
 #   "unsigned packet", "bad signature" or "signature replayed" (an old timestamp sent again).
-#   false (the default) also takes unsigned packets, never a badly signed one.
+#   false (the default) also takes unsigned packets, never a badly signed one. A signature is
+#   checked before anything of the packet is used: a refused packet cannot make the real
+#   sender's next ones look replayed.
+# - max_future_s: a signed packet whose timestamp is more than this many seconds ahead of this
+#   machine's clock is rejected as "signature from the future" (default 60).
 # A link not listed may carry any source, unsigned. Example: the ADS-B receiver's link, which
 # must not speak for UAVs, and the ground station's, signed:
 #   links:
@@ -49,9 +53,12 @@ connect: "udpin:127.0.0.1:14550"
 links: {}
 
 # Messages a second that one input link, and one MAVLink system id on it, may bring; the excess
-# is skipped before decoding and counted ("rate cap: link", "rate cap: sender"). An ADS-B
-# receiver forwards every aircraft under one system id: a busy sky is some 100 aircraft at
-# 2 Hz, plus Remote ID.
+# is skipped before decoding and counted ("rate cap: link", "rate cap: sender"). Live, each
+# packet is judged by its header on the thread that reads its link, before it is queued, so a
+# flood costs the flooder; a sender over its own cap does not use up its link's. A replay applies
+# them on message time. What arrives faster than a UDP link can be read is dropped by the
+# kernel and counted too ("kernel receive buffer overflow"). An ADS-B receiver forwards every
+# aircraft under one system id: a busy sky is some 100 aircraft at 2 Hz, plus Remote ID.
 rate_caps:
   per_link_per_s: 5000
   per_sender_per_s: 1000
@@ -152,6 +159,15 @@ identity:
   fuse_vertical_m: 50.0     # ADS-B pressure altitude and GNSS altitude differ by tens of metres
   fuse_speed_ms: 3.0
   fuse_after_s: 5.0
+  # One id heard from two places (a forger under a real address, two transponders set alike) is
+  # two aircraft only when a consistent run of its reports stays apart from the track beyond the
+  # reports' own uncertainty for several seconds: the 95 % horizontal error a report declares
+  # (Remote ID), else this one by source, plus the time resolution. ADSB_VEHICLE carries no
+  # NACp, and multi-receiver network feeds place one aircraft a few hundred metres apart at once.
+  default_accuracy_m:
+    adsb: 300.0
+    own_uav: 10.0
+    remote_id: 30.0
 
 tracking:
   # Seconds without a report after which a track is dropped, and no longer predicted. An
@@ -168,10 +184,12 @@ tracking:
   # receiver's 0 m MSL for "unknown", a GNSS without a fix). Pressure altitude reads up to
   # about 220 m low on the highest-pressure days (1040 hPa), hence the margin.
   min_height_m: -300.0
-  # Aircraft tracked at once. A new aircraft beyond it takes the place of the one farthest
-  # from the reference if it is nearer, and is otherwise rejected ("track table full",
-  # counted and logged once). With every aircraft in one terminal area, a GMR-net cycle of 500
-  # takes about the 1 s period on two cores (benchmarks/results/scale_dense.txt).
+  # Aircraft tracked at once. Beyond it a new aircraft takes the place of a track that is new,
+  # unconfirmed, stationary or on the ground, whatever its distance ("track table full:
+  # lower-priority track dropped"); it never takes a confirmed airborne one's, and is then
+  # rejected ("track table full"; each counted and logged once). With every aircraft in one
+  # terminal area, a GMR-net cycle of 500 takes about the 1 s period on two cores
+  # (benchmarks/results/scale_dense.txt).
   max_aircraft: 500
   # Kalman filter noise (constant-velocity model, 1 sigma), tuned on TrajAir tracks with
   # benchmarks/tune_tracking.py: these maximise the likelihood of the 1 s innovations on the

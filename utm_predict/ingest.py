@@ -5,8 +5,8 @@ every command that reads traffic (run, replay, plot, train --tlogs, the
 benchmarks): the link policy (which sources a link may report), decoding to
 `core.Observation`, the new-ids cap, the wind, the track table, message time
 and the start of a new recording. The rate caps and signing act earlier,
-where the bytes arrive (`mavlink.source`); `Ingest.caps` is what it hands
-them. It knows nothing of prediction.
+where the bytes arrive, on each link's reading thread (`mavlink.source`):
+open every source with `caps=ingest.caps`. It knows nothing of prediction.
 
 No message can stop it: the decoder checks every field before any
 arithmetic, and an exception while handling one message anyway is counted

@@ -53,7 +53,7 @@ def record(cfg: Config, tlog: str | Path, pair: tuple[str, str]) -> _Encounter:
     encounter = _Encounter(tuple(sorted(pair)))
     daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[encounter])
     daemon.cycle_listeners.append(encounter)
-    with open_source(str(tlog), daemon.rejects) as source:
+    with open_source(str(tlog), daemon.rejects, caps=daemon.ingest.caps) as source:
         for time, msg in source:
             daemon.handle(time, msg)
     daemon.finish()

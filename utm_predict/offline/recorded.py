@@ -151,7 +151,7 @@ def read_traffic(paths: Iterable[str | Path], cfg: Config, classes: Iterable[Air
     with tqdm(desc="reading recordings", unit=" msg", unit_scale=True, mininterval=5, leave=False) as progress:
         for number, path in enumerate(paths, 1):
             progress.set_postfix_str(f"file {number}/{len(paths)}", refresh=False)
-            with open_source(str(path), builder.rejects) as source:
+            with open_source(str(path), builder.rejects, caps=builder.ingest.caps) as source:
                 for time, msg in source:
                     builder.feed(time, msg)
                     progress.update()
