@@ -58,14 +58,15 @@ class LocalFrame:
         lat, lon = math.radians(self.lat), math.radians(self.lon)
         return x, y, z, math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
 
-    def point_to_enu(self, lat: float, lon: float, alt_msl_m: float) -> np.ndarray:
-        """`to_enu` of one point, with scalar arithmetic: a report is decoded in microseconds."""
+    def point_to_enu(self, lat: float, lon: float, alt_msl_m: float) -> tuple[float, float, float]:
+        """`to_enu` of one point as (east, north, up) floats, with scalar arithmetic: a report is
+        decoded in microseconds."""
         x0, y0, z0, sin_lat0, cos_lat0, sin_lon0, cos_lon0 = self._reference_ecef
         x, y, z = _ecef(lat, lon, self.elevation_m)
         dx, dy, dz = x - x0, y - y0, z - z0
         east = -sin_lon0 * dx + cos_lon0 * dy
         north = -sin_lat0 * cos_lon0 * dx - sin_lat0 * sin_lon0 * dy + cos_lat0 * dz
-        return np.array([east, north, alt_msl_m - self.elevation_m])
+        return east, north, alt_msl_m - self.elevation_m
 
     def to_wgs84(self, enu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(..., 3) ENU metres → (lat deg, lon deg, alt m MSL)."""

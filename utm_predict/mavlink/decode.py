@@ -224,9 +224,9 @@ class Decoder:
                      callsign: str, reported_on_ground: bool = False,
                      height_above_takeoff_m: float = math.nan, horizontal_accuracy_m: float = math.nan,
                      sender: tuple[int, int] = (0, 0)) -> Observation | None:
-        values = (lat, lon, alt_m, *(velocity or ()))
-        if not all(math.isfinite(v) for v in values):
-            self.rejects.add("non_finite_value", f"{aircraft_id}: {values}")
+        total = lat + lon + alt_m + (velocity[0] + velocity[1] + velocity[2] if velocity is not None else 0.0)
+        if total - total != 0.0:  # NaN for a NaN or an infinity anywhere in the sum
+            self.rejects.add("non_finite_value", f"{aircraft_id}: {(lat, lon, alt_m, *(velocity or ()))}")
             return None
         if abs(lat) > 90.0:
             self.rejects.add("latitude_out_of_range", f"{aircraft_id}: {lat:.7f} deg")
@@ -248,12 +248,13 @@ class Decoder:
         if velocity is not None and math.hypot(*velocity) > MAX_SPEED_MS:
             self.rejects.add("speed_out_of_range", f"{aircraft_id}: {math.hypot(*velocity):.1f} m/s")
             return None
-        position = self.frame.point_to_enu(lat, lon, alt_m)
-        if position[0] * position[0] + position[1] * position[1] > self.area_radius_m * self.area_radius_m:
+        east, north, up = self.frame.point_to_enu(lat, lon, alt_m)
+        if east * east + north * north > self.area_radius_m * self.area_radius_m:
             # Far outside the site: not our traffic, and a flat frame that far out is distorted.
-            self.rejects.add("outside_site_area", f"{aircraft_id}: {math.hypot(position[0], position[1]) / 1000:.0f} km "
+            self.rejects.add("outside_site_area", f"{aircraft_id}: {math.hypot(east, north) / 1000:.0f} km "
                                                   f"from the reference")
             return None
+        position = np.array((east, north, up))
         position.flags.writeable = False
         if velocity is not None:
             velocity = np.array(velocity)
