@@ -167,8 +167,7 @@ class Refusals:
         with self._lock:
             counts, self._counts = self._counts, {}
         for reason, (n, detail) in counts.items():
-            rejects.add(reason, detail)  # logs the first of a reason
-            rejects.counts[reason] += n - 1
+            rejects.add(reason, detail, n)
 
 
 def _count(counts: dict[str, list], reason: str, detail: str, n: int = 1) -> None:
