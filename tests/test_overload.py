@@ -23,21 +23,30 @@ def _adsb(frame: geo.LocalFrame, icao: int, east_m: float, north_m: float, headi
     return PARSER.decode(bytearray(packet))
 
 
-def test_a_full_track_table_keeps_the_aircraft_nearest_the_reference(caplog) -> None:
+def test_a_full_track_table_keeps_confirmed_airborne_aircraft_whatever_their_distance(caplog) -> None:
+    """Three places: two aircraft flying far out and one parked at the field, all heard for 4 s."""
     cfg = config.load(overrides=["tracking.max_aircraft=3", "predictor=cv"])
     daemon = Daemon(cfg, ConstantVelocityPredictor(), sinks=[])
     frame = geo.Site.from_reference(cfg.reference).local_frame()
-    for icao, east in ((0xA00001, 1000.0), (0xA00002, 2000.0), (0xA00003, 3000.0)):
-        daemon.handle(T0, _adsb(frame, icao, east, 0.0))
-    daemon.handle(T0 + 0.1, _adsb(frame, 0xA00004, 9000.0, 0.0))  # farther than all three: turned away
-    assert sorted(t.aircraft_id for t in daemon.tracks) == ["A00001", "A00002", "A00003"]
-    assert daemon.rejects.counts["track table full"] == 1
-    daemon.handle(T0 + 0.2, _adsb(frame, 0xA00005, 0.0, 500.0))  # nearer: the farthest gives way
-    assert sorted(t.aircraft_id for t in daemon.tracks) == ["A00001", "A00002", "A00005"]
-    assert daemon.rejects.counts["track table full: farthest aircraft dropped"] == 1
+    for k in range(5):
+        daemon.handle(T0 + k, _adsb(frame, 0xA00001, 20_000.0 + 50.0 * k, 0.0))
+        daemon.handle(T0 + k, _adsb(frame, 0xA00002, -30_000.0 + 50.0 * k, 9000.0))
+        daemon.handle(T0 + k, _adsb(frame, 0xA00003, 100.0, 0.0, speed_ms=0.0, alt_m=0.0))
+    # A new aircraft near the reference takes the parked one's place, not a far one's.
+    daemon.handle(T0 + 4.5, _adsb(frame, 0xA00004, 500.0, 0.0))
+    assert sorted(t.aircraft_id for t in daemon.tracks) == ["A00001", "A00002", "A00004"]
+    assert daemon.rejects.counts["track table full: lower-priority track dropped"] == 1
+    # A parked newcomer outranks nothing left; once A00004 is confirmed, no newcomer gets in.
+    daemon.handle(T0 + 4.6, _adsb(frame, 0xA00005, 0.0, 0.0, speed_ms=0.0, alt_m=0.0))
+    for k in range(5, 9):
+        for icao, east, north in ((0xA00001, 20_000.0, 0.0), (0xA00002, -30_000.0, 9000.0), (0xA00004, 275.0, 0.0)):
+            daemon.handle(T0 + k, _adsb(frame, icao, east + 50.0 * k, north))
+    assert daemon.rejects.total == 2  # every report of the tracked aircraft was taken
+    daemon.handle(T0 + 8.5, _adsb(frame, 0xA00006, 300.0, 0.0))
+    assert sorted(t.aircraft_id for t in daemon.tracks) == ["A00001", "A00002", "A00004"]
+    assert daemon.rejects.counts["track table full"] == 2
+    assert daemon.rejects.counts["track table full: lower-priority track dropped"] == 1
     assert sum("track table full" in r.getMessage() for r in caplog.records) == 2  # one line per reason
-    daemon.handle(T0 + 1.0, _adsb(frame, 0xA00001, 1050.0, 0.0))  # tracked aircraft keep reporting
-    assert daemon.rejects.counts["track table full"] == 1
 
 
 def test_a_live_daemon_whose_cycles_overrun_skips_to_the_clock_and_still_alerts() -> None:

@@ -106,17 +106,26 @@ def test_the_default_listens_on_the_loopback_and_every_interface_is_a_warning(tm
     assert any("listening on every network interface" in line for line in lines)
 
 
-def test_a_flood_from_one_sender_is_capped_and_the_others_still_get_through() -> None:
+def test_a_flood_from_one_sender_is_capped_and_the_others_still_get_through(tmp_path) -> None:
+    """Replayed as `replay` reads a tlog: the caps act where the packets are read."""
+    from utm_predict.mavlink import TlogWriter, encode_adsb_vehicle
+    from utm_predict.mavlink.source import open_source
+
     cfg = config.load(overrides=["predictor=cv", "rate_caps.per_sender_per_s=50"])
     daemon = Daemon(cfg, load_predictor("cv"), sinks=[])
     frame = geo.Site.from_reference(cfg.reference).local_frame()
-    flood = _adsb(frame, 0xC00001, 3000.0, 0.0)  # system 1, 2,000 a second
+    lat, lon, alt = (float(v) for v in frame.to_wgs84([3000.0, 0.0, 600.0]))
+    flood = encode_adsb_vehicle(0xC00001, lat, lon, alt, heading_deg=90.0, speed_ms=50.0)  # system 1, 2,000 a second
     lat, lon, alt = (float(v) for v in frame.to_wgs84([100.0, 0.0, 50.0]))
-    for k in range(5):
-        for n in range(2000):
-            daemon.handle(T0 + k + n / 2000, flood, 0)
-        uav = PARSER.decode(bytearray(encode_global_position_int(7, lat, lon + k * 1e-5, alt, seq=k)))
-        daemon.handle(T0 + k + 0.9999, uav, 0)  # system 7 is not the flood
+    path = tmp_path / "flood.tlog"
+    with TlogWriter(path) as tlog:
+        for k in range(5):
+            for n in range(2000):
+                tlog.write(flood, T0 + k + n / 2000)
+            tlog.write(encode_global_position_int(7, lat, lon + k * 1e-5, alt, seq=k), T0 + k + 0.9999)  # not the flood
+    with open_source(str(path), daemon.rejects, caps=daemon.ingest.caps) as source:
+        for time, msg in source:
+            daemon.handle(time, msg)
     assert daemon.rejects.counts["rate cap: sender"] == 5 * (2000 - 50)
     assert "sys7" in {t.aircraft_id for t in daemon.tracks}
     assert daemon.cycle_stats.count >= 4

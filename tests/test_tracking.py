@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -104,10 +105,24 @@ def test_duplicate_and_out_of_order_reports_are_counted_and_ignored() -> None:
     for ti in range(5):
         table.update(_obs(float(ti), _line(ti), VELOCITY))
     before = table.track("A1B2C3").kf.x.copy()
-    assert not table.update(_obs(4.0, _line(4) + 500.0))
+    assert not table.update(_obs(4.0, _line(4), VELOCITY))  # the same report again
     assert not table.update(_obs(2.5, _line(2.5)))
     np.testing.assert_array_equal(table.track("A1B2C3").kf.x, before)
     assert rejects.counts == {"duplicate report": 1, "out-of-order report": 1}
+
+
+def test_a_report_at_the_same_instant_from_elsewhere_is_judged_by_its_position() -> None:
+    """Same time, another place: not a duplicate. 866 m away at once is no jitter; 20 m away is
+    another receiver's fix of the same aircraft, and counts."""
+    table, rejects = _table()
+    for ti in range(5):
+        table.update(_obs(float(ti), _line(ti), VELOCITY))
+    before = table.track("A1B2C3").kf.x.copy()
+    assert not table.update(_obs(4.0, _line(4) + 500.0, VELOCITY))
+    np.testing.assert_array_equal(table.track("A1B2C3").kf.x, before)
+    assert rejects.counts == {"implausible jump": 1}
+    assert table.update(_obs(4.0, _line(4) + [20.0, 0.0, 0.0], VELOCITY))
+    assert 0.0 < table.track("A1B2C3").position[0] - _line(4)[0] < 20.0
 
 
 def test_impossible_jump_is_gated_and_the_track_carries_on() -> None:
@@ -192,3 +207,18 @@ def test_snapshot_stacks_a_thousand_tracks() -> None:
     assert snap.positions.shape == (1000, 11, 3) and snap.complete.all()
     k = snap.ids.index("00002A")
     assert snap.positions[k, -1] == pytest.approx(start[42] + (12.0 - 0.2) * velocity[42], abs=1.0)
+
+
+@pytest.mark.parametrize("source, accuracy_m, splits", [("remote_id", 10.0, True), ("adsb", math.nan, False)],
+                         ids=["declared 10 m", "adsb, no accuracy"])
+def test_a_split_needs_evidence_beyond_the_accuracy_the_reports_declare(source, accuracy_m, splits) -> None:
+    """A second stream 80 m aside at the same instants: two aircraft when the reports declare 10 m
+    (95 %), one jittering one under ADS-B's few hundred metres."""
+    table, _ = _table()
+    for ti in range(12):
+        for offset in (0.0, 80.0):
+            table.update(Observation("rid:1581F5FKD" if source == "remote_id" else "A1B2C3", T0 + ti,
+                                     _line(ti) + [0.0, offset, 0.0], VELOCITY, source, AircraftClass.UAV,
+                                     horizontal_accuracy_m=accuracy_m))
+    assert table.identity_conflicts_total == (1 if splits else 0)
+    assert len(table) == (2 if splits else 1)

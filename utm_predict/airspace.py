@@ -25,8 +25,10 @@ The rules, in full:
 3. Pairs that are never a conflict: two aircraft on the ground; a manned
    aircraft on the ground and a manned aircraft at field level (a take-off
    or landing roll past it: runway traffic, which airborne separation does
-   not govern); two tracks of one aircraft (rule 5). Nothing else is
-   excluded: a UAV, even landed, against a manned aircraft on its take-off
+   not govern); two tracks of one aircraft (rule 5); an id and its suspect
+   twin (`twin_pairs`: one id heard from two places at once, one of which is
+   not there), each still judged against every other aircraft. Nothing else
+   is excluded: a UAV, even landed, against a manned aircraft on its take-off
    roll is judged.
 4. Minima: `separation_uas` when neither aircraft is manned (UAV, surface
    vehicle or obstacle against one another), `separation` for every pair
@@ -39,6 +41,13 @@ The rules, in full:
    tracked, for `identity.fuse_after_s`. While such a pair is still together
    from its start it is "pending" and does not alert against itself. Two
    aircraft that were ever apart are never fused: converging aircraft alert.
+6. A full track table (`tracking.max_aircraft`) keeps, whatever their
+   distance, confirmed airborne tracks first, then airborne before grounded,
+   moving before stationary, confirmed before unconfirmed, then the tracks
+   with more reports and the most recent (`keep_rank`). A new id takes the
+   place of the lowest-ranked track only when it outranks it, so it never
+   evicts a confirmed airborne track: forged ids, parked or new each second,
+   cannot buy a real aircraft's place.
 """
 
 from __future__ import annotations
@@ -49,12 +58,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from utm_predict.config import Config, Ground, Identity, Separation
-from utm_predict.core import AircraftClass
+from utm_predict.core import AircraftClass, is_twin, twin_base
 
 # A UAV reporting less than this height above its take-off point, and slower than
 # UAV_STILL_SPEED_MS, sits on its pad: GNSS/baro height noise is about a metre.
 UAV_LANDED_HEIGHT_M = 1.5
 UAV_STILL_SPEED_MS = 0.5
+# Rule 6: a track is confirmed after this many reports taken over at least this long (a
+# forged id must keep its story up for seconds), and moving above this speed.
+CONFIRM_REPORTS = 4
+CONFIRM_AFTER_S = 3.0
+MOVING_SPEED_MS = 1.0
 
 
 _ALWAYS_ON_GROUND = frozenset({AircraftClass.SURFACE, AircraftClass.OBSTACLE})
@@ -111,6 +125,17 @@ class AirspaceRules:
                                       & (speed_ms < UAV_STILL_SPEED_MS)))
         return AirspaceState(manned_on_ground | uav_on_ground | fixed, manned & at_field_level, manned)
 
+    def on_ground(self, aircraft_class: AircraftClass, height_m: float, speed_ms: float, reported_on_ground: bool,
+                  height_above_takeoff_m: float) -> bool:
+        """Rule 2 for one aircraft, as `state` decides it, without arrays (a new track at a full table)."""
+        if aircraft_class in _ALWAYS_ON_GROUND:
+            return True
+        if aircraft_class is AircraftClass.UAV:
+            return bool(reported_on_ground) or (height_above_takeoff_m < UAV_LANDED_HEIGHT_M
+                                                and speed_ms < UAV_STILL_SPEED_MS)
+        max_speed = self.ground.rotorcraft_max_speed_ms if aircraft_class.hovers else self.ground.max_speed_ms
+        return aircraft_class.manned and height_m < self.ground.max_height_m and speed_ms < max_speed
+
     def may_conflict(self, state: AirspaceState, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """Rule 3 (without rule 5, which the tracker applies): (P,) bool for index pairs i, j."""
         g, f = state.on_ground, state.manned_at_field_level
@@ -147,3 +172,25 @@ def together(identity: Identity, gap_m: np.ndarray, velocity_gap_ms: np.ndarray)
 
 # Which source's track survives a fusion: our own link is the most precise, then Remote ID.
 SOURCE_PRIORITY = {"own_uav": 0, "remote_id": 1, "adsb": 2}
+
+
+def twin_pairs(ids: Sequence[str]) -> np.ndarray:
+    """Rule 3's twins: (P, 2) index pairs of an id and its suspect twin, both in `ids`."""
+    index = {a: k for k, a in enumerate(ids)}
+    pairs = [(index[twin_base(a)], k) for k, a in enumerate(ids) if is_twin(a) and twin_base(a) in index]
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def confirmed(reports: int, span_s: float) -> bool:
+    """Rule 6: several reports consistent with the track, over some seconds."""
+    return reports >= CONFIRM_REPORTS and span_s >= CONFIRM_AFTER_S
+
+
+def keep_rank(is_confirmed: bool, on_ground: bool, speed_ms: float, reports: int, last_time: float) -> tuple:
+    """Rule 6: the order in which a full track table keeps its tracks; the lowest gives way first.
+
+    speed_ms is NaN when unknown (not shown to move). A new id is ranked as unconfirmed with one report.
+    """
+    airborne = not on_ground
+    return (is_confirmed and airborne, airborne, speed_ms >= MOVING_SPEED_MS, is_confirmed,
+            min(reports, CONFIRM_REPORTS), last_time)
