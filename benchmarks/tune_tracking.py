@@ -93,7 +93,7 @@ def run_filter(tracking: config.Tracking, cfg: config.Config, measured: list[np.
             if not table.update(Observation(aircraft, T0 + t, z[t], None, "adsb", AircraftClass.UNKNOWN)):
                 continue
             kf = table.track(aircraft).kf
-            if t > 0:
+            if t > 0 and np.diag(kf.S).all():  # a track just restarted from a run has no innovation yet
                 innovation.append(kf.y)
                 spread.append(np.diag(kf.S))  # S is diagonal: no velocity measured, axes independent
             if truth is not None and t >= WARM_UP_S:
