@@ -59,9 +59,11 @@ KERNEL_OVERFLOW = "kernel receive buffer overflow"
 # and remembers at most MAX_UDP_PEERS of them.
 PEER_TIMEOUT_S = 30.0
 MAX_UDP_PEERS = 64
-# Reads (a datagram, or up to READ_BYTES of a stream) of one link waiting for a daemon that has
-# fallen behind: one link's backlog cannot crowd out another's.
-MAX_QUEUED_READS = 1024
+# Packets of one link waiting for a daemon that has fallen behind: one link's backlog cannot crowd
+# out another's. The caps let a link bring at most rate_caps.per_link_per_s a second, bursts
+# included (a flooder's allowance arrives at the start of each second), so only a daemon stalled
+# for seconds fills it.
+MAX_QUEUED_PACKETS = 16384
 
 
 def _print_to_stderr(*values, **kwargs) -> None:
@@ -377,7 +379,7 @@ class MultiLinkSource:
     to each packet (LinkSource._receive) and queues what passes, stamped with
     the receive time; the iterating thread decodes, and counts every refusal
     in `rejects`. A daemon that falls behind finds at most `max_queued`
-    reads of each link waiting: the ones past that are dropped and counted
+    packets of each link waiting: the ones past that are dropped and counted
     as "input_overflow". write() sends on every link.
 
     `connect` may instead be a single tlog path, replayed on its recorded
@@ -385,7 +387,7 @@ class MultiLinkSource:
     or call close(), from the iterating thread, which counts the last refusals.
     """
 
-    def __init__(self, connect: str | Sequence[str], rejects: Rejects, max_queued: int = MAX_QUEUED_READS,
+    def __init__(self, connect: str | Sequence[str], rejects: Rejects, max_queued: int = MAX_QUEUED_PACKETS,
                  links: Mapping | None = None, caps: RateCaps | None = None) -> None:
         """`links`: connection string → its `config.Link` settings (signing); a link not in it is unsigned.
         `caps`: the rate caps, applied to each link by its number; None, no caps."""
@@ -398,8 +400,9 @@ class MultiLinkSource:
         self._closed = False
         self._epoch = _receive_epoch()
         self._max_queued = max_queued
-        self._inbox: queue.Queue[tuple[float, int, list[bytes]]] = queue.Queue()
-        # Reads of each link put in the inbox (by its reader) and taken out (by the iterating thread).
+        # What one reader read at once: (link, [(receive time, packets) per read]).
+        self._inbox: queue.Queue[tuple[int, list[tuple[float, list[bytes]]]]] = queue.Queue()
+        # Packets of each link put in the inbox (by its reader) and taken out (by the iterating thread).
         self._queued = [0] * len(urls)
         self._taken = [0] * len(urls)
         self._readers: list[threading.Thread] = []
@@ -438,15 +441,15 @@ class MultiLinkSource:
         last_yield = self.now()
         while not self._closed:
             try:
-                received, index, packets = self._inbox.get(timeout=max(0.0, last_yield + TICK_S - self.now()))
+                index, reads = self._inbox.get(timeout=max(0.0, last_yield + TICK_S - self.now()))
             except queue.Empty:
-                packets = []
+                reads = []
             else:
-                self._taken[index] += 1
-            # What the readers refused before this read was queued is counted before it is yielded.
+                self._taken[index] += sum(len(packets) for _, packets in reads)
+            # What the readers refused before these reads were queued is counted before they are yielded.
             for link in self.links:
                 link.refused.drain(self.rejects)
-            if packets:
+            for received, packets in reads:
                 # Readers stamp and queue independently, and a tick may pass a queued read: never go back.
                 time = received if self.latest_time is None else max(received, self.latest_time)
                 for msg in self.links[index]._decode(packets):
@@ -460,14 +463,20 @@ class MultiLinkSource:
     def _read_link(self, index: int) -> None:
         link = self.links[index]
         while not self._closed:
+            # One queue entry per batch of reads: a burst of datagrams costs the queue one entry.
+            room = self._max_queued - (self._queued[index] - self._taken[index])
+            kept, dropped = [], 0
             for time, packets in link._receive():
-                if not packets:
-                    continue
-                if self._queued[index] - self._taken[index] >= self._max_queued:
-                    link.refused.merge({"input_overflow": [1, f"{link.url}: the daemon fell behind"]})
+                if len(packets) <= room:
+                    kept.append((time, packets))
+                    room -= len(packets)
                 else:
-                    self._queued[index] += 1
-                    self._inbox.put((time, index, packets))
+                    dropped += len(packets)
+            if dropped:
+                link.refused.merge({"input_overflow": [dropped, f"{link.url}: the daemon fell behind"]})
+            if kept:
+                self._queued[index] += sum(len(packets) for _, packets in kept)
+                self._inbox.put((index, kept))
 
     def write(self, packet: bytes) -> None:
         """Write `packet` on every link (see LinkSource.write)."""
