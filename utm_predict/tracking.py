@@ -61,8 +61,8 @@ from scipy.spatial import cKDTree
 
 from utm_predict import airspace
 from utm_predict.airspace import AirspaceRules, AirspaceState
-from utm_predict.core import AircraftClass, Observation, is_twin, twin_id
 from utm_predict.config import Identity, Tracking
+from utm_predict.core import AircraftClass, Observation, is_twin, twin_id
 from utm_predict.rejects import Rejects
 
 log = logging.getLogger("utm_predict.tracking")
