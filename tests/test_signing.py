@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
+import os
+import signal
 import socket
+import subprocess
+import sys
 import time
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from utm_predict import config
+from utm_predict import config, geo
 from utm_predict.alerts import AlertEvent
 from utm_predict.config import Link
 from utm_predict.mavlink.collision import CollisionSink
@@ -220,3 +226,58 @@ def test_max_future_s_is_read_per_link(tmp_path) -> None:
     settings.write_text(f'links:\n  "udpin:127.0.0.1:14550": {{signing_key: "{key}", max_future_s: -1}}\n')
     with pytest.raises(config.ConfigError, match="max_future_s"):
         config.load(settings)
+
+
+@pytest.mark.slow
+def test_a_real_signed_pair_is_alerted_on_time_after_every_lock_out_attack(tmp_path) -> None:
+    """`utm-predict run` on a signed link: a forged packet a year ahead under the real sender's ids,
+    a correctly signed one a year ahead, and forgeries over all 256 link ids, then the real sender's
+    head-on pair, which must be alerted before it loses separation."""
+    cfg = config.load()
+    frame = geo.LocalFrame(cfg.reference.lat, cfg.reference.lon, cfg.reference.elevation_m)
+    gap_m, speed_ms = 3000.0, 100.0
+    los_after_s = (gap_m - cfg.separation.horizontal_m) / (2 * speed_ms)
+    port = _free_udp_port()
+    url = f"udpin:127.0.0.1:{port}"
+    settings = tmp_path / "site.yaml"
+    settings.write_text(f'links:\n  "{url}": {{signing_key: "{_key_file(tmp_path)}", require_signed: true}}\n')
+    alerts = tmp_path / "alerts.jsonl"
+    daemon = subprocess.Popen([sys.executable, "-m", "utm_predict.cli", "run", "--config", str(settings),
+                               "--connect", url, "--alerts", str(alerts), "--set", "predictor=cv"],
+                              stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    real = _packer(KEY)
+    raised = None
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        sender.connect(("127.0.0.1", port))
+        try:
+            for line in daemon.stderr:
+                if "listening on" in line:
+                    break
+            sender.send(_adsb(_at(_packer(WRONG_KEY), time.time() + YEAR_S), 0xBAD001))
+            sender.send(_adsb(_at(_packer(KEY), time.time() + YEAR_S), 0xBAD002))
+            forger = _packer(WRONG_KEY)
+            for link_id in range(256):
+                sender.send(_adsb(_at(forger, time.time() + YEAR_S, link_id), 0xBAD100 + link_id))
+            real.signing.timestamp = signing_timestamp(time.time())
+            start = time.monotonic()
+            while (elapsed := time.monotonic() - start) < los_after_s and raised is None:
+                for icao, east, heading in ((0xA1B2C3, -gap_m / 2 + speed_ms * elapsed, 90.0),
+                                            (0x4D2F10, gap_m / 2 - speed_ms * elapsed, 270.0)):
+                    lat, lon, _ = frame.to_wgs84(np.array([east, 0.0, 0.0]))
+                    msg = mavlink.MAVLink_adsb_vehicle_message(
+                        icao, int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)), 0, 1_000_000,
+                        int(heading * 100), int(speed_ms * 100), 0, b"TEST", 1, 1,
+                        mavlink.ADSB_FLAGS_VALID_COORDS | mavlink.ADSB_FLAGS_VALID_ALTITUDE
+                        | mavlink.ADSB_FLAGS_VALID_HEADING | mavlink.ADSB_FLAGS_VALID_VELOCITY, 0)
+                    sender.send(bytes(msg.pack(real)))
+                lines = alerts.read_text().splitlines() if alerts.exists() else []
+                raised = next((json.loads(line) for line in lines if '"raised"' in line), None)
+                time.sleep(0.5)
+        finally:
+            daemon.send_signal(signal.SIGINT)
+            err = daemon.stderr.read()
+            daemon.wait(timeout=30)
+    assert daemon.returncode == 0, err
+    assert raised is not None and raised["aircraft"] == ["4D2F10", "A1B2C3"], err
+    assert "signature from the future: 1" in err and "bad signature: 257" in err
+    assert "signature replayed" not in err
