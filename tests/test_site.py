@@ -218,8 +218,10 @@ def test_run_record_writes_what_replay_reads_and_survives_sigterm(tmp_path) -> N
     assert received == sent
     assert recorded and f"recorded {received} messages" in err, err[-1500:]
     assert sum(1 for f in recorded for _ in open_source(str(f), Rejects())) == received
-    for path in recorded:
-        assert cli.main(["replay", str(path), "--alerts", str(replay_alerts), "--set", "predictor=cv"]) == 0
+    # A run across the hour writes two files: one recording, replayed as one stream.
+    whole = tmp_path / "whole.tlog"
+    whole.write_bytes(b"".join(path.read_bytes() for path in recorded))
+    assert cli.main(["replay", str(whole), "--alerts", str(replay_alerts), "--set", "predictor=cv"]) == 0
     live = [json.loads(line) for line in live_alerts.read_text().splitlines() if '"raised"' in line]
     replayed = [json.loads(line) for line in replay_alerts.read_text().splitlines() if '"raised"' in line]
     assert [a["aircraft"] for a in live] == [a["aircraft"] for a in replayed] == [["4D2F10", "A1B2C3"]]
