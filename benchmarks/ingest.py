@@ -562,7 +562,7 @@ def live_run(args, cfg: config.Config, flood: bool, workdir: Path, report=print)
     pair_missing = sum(1 for _, a in pair_window if any(x is None for x in a))
     in_flood = [n for t, _, n in samples if FLOOD_START_S + 2.0 <= t <= FLOOD_START_S + args.flood_seconds]
     result = {
-        "flood": flood, "command": " ".join(command), "startup_s": startup_s, "feed_s": feed_s,
+        "flood": flood, "command": " ".join(["utm-predict", *command[1:]]).replace(str(workdir), "WORKDIR"), "startup_s": startup_s, "feed_s": feed_s,
         "flood_rate": args.flood_rate if flood else 0, "flood_seconds": args.flood_seconds if flood else 0,
         "flood_sent": flood_sent.value if flood else 0,
         "flood_window_s": [FLOOD_START_S, FLOOD_START_S + args.flood_seconds] if flood else None,
