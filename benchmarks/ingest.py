@@ -42,7 +42,6 @@ import math
 import multiprocessing
 import os
 import platform
-import signal
 import socket
 import subprocess
 import sys
@@ -65,7 +64,7 @@ from utm_predict.mavlink.tlog import encode_adsb_vehicle, encode_global_position
 from utm_predict.rejects import Rejects
 from utm_predict.tracking import TrackTable
 
-from soak import _free_port, scrape  # the live daemon's ports and metrics, as the soak reads them
+from soak import _free_port, scrape, stop  # the live daemon's ports, metrics and stop, as the soak has them
 
 RESULTS = Path(__file__).resolve().parent / "results"
 # The whole daemon's rate before the ingest was rebuilt (issue 18).
@@ -546,13 +545,7 @@ def live_run(args, cfg: config.Config, flood: bool, workdir: Path, report=print)
         finally:
             if flood_process is not None and flood_process.is_alive():
                 flood_process.terminate()
-            if daemon.poll() is None:
-                daemon.send_signal(signal.SIGINT)
-                try:
-                    daemon.wait(timeout=60)
-                except subprocess.TimeoutExpired:
-                    daemon.kill()
-                    daemon.wait()
+            stop(daemon, timeout_s=60)
     events = [json.loads(line) for line in alerts_path.read_text().splitlines()] if alerts_path.exists() else []
     raised = [e for e in events if e.get("event") == "raised"]
     first = min((e["time"] for e in raised if e["aircraft"] == pair_ids), default=None)

@@ -85,6 +85,17 @@ def scrape(port: int) -> dict[str, dict[str, float]]:
     return figures
 
 
+def stop(daemon: subprocess.Popen, timeout_s: float) -> None:
+    """SIGINT, as an operator stops it; killed if it has not exited within `timeout_s`."""
+    if daemon.poll() is None:
+        daemon.send_signal(signal.SIGINT)
+        try:
+            daemon.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            daemon.kill()
+            daemon.wait()
+
+
 def _process_figures(pid: int) -> tuple[int, float]:
     """(resident memory kB, CPU seconds) of a process, from /proc."""
     status = Path(f"/proc/{pid}/status").read_text()
@@ -226,13 +237,7 @@ def run_soak(seconds: float, predictor: str = "gmrnet", seed: int = 0, workdir: 
             cpu_s = _process_figures(daemon.pid)[1]
         finally:
             sender.close()
-            if daemon.poll() is None:
-                daemon.send_signal(signal.SIGINT)
-                try:
-                    daemon.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    daemon.kill()
-                    daemon.wait()
+            stop(daemon, timeout_s=30)
     if daemon.returncode != 0:
         result.failures.append(f"the daemon exited with status {daemon.returncode} on SIGINT (log {log_path})")
     _check(result, traffic, metrics, alerts_path, rss, seconds, time.time())

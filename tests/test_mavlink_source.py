@@ -44,6 +44,23 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+# Idle ticks (one each TICK_S) a live test waits for an expected message before it gives up.
+PATIENCE_TICKS = 20
+
+
+def first_icaos(source, n: int) -> list[int]:
+    """The ICAO addresses of the first `n` messages a live source yields, its idle ticks skipped."""
+    got, ticks = [], 0
+    for _, msg in source:
+        if msg is None:
+            ticks += 1
+            assert ticks <= PATIENCE_TICKS, f"only {got} came"
+            continue
+        got.append(msg.ICAO_address)
+        if len(got) == n:
+            return got
+
+
 def test_tlog_round_trip_keeps_packets_and_times(tmp_path):
     records = [(p, T0 + 0.25 * i + 1e-6) for i, p in enumerate(packets(6))]
     records.append((encode_global_position_int(3, 40.78, -79.95, 500.0, (1.0, 2.0, 0.0)), T0 + 2.0))
@@ -176,12 +193,7 @@ def test_an_empty_datagram_is_nothing_and_does_not_take_the_link_down(caplog):
             socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
         for datagram in (b"", packets(1)[0], b"", packets(2)[1]):
             sender.sendto(datagram, ("127.0.0.1", port))
-        got = []
-        for _, msg in source:
-            assert msg is not None, f"only {got} came"
-            got.append(msg.ICAO_address)
-            if len(got) == 2:
-                break
+        got = first_icaos(source, 2)
     assert got == [1, 2] and rejects.total == 0
     assert not [r for r in caplog.records if "failed" in r.getMessage()]
 
@@ -199,12 +211,7 @@ def test_a_stream_is_framed_across_reads_and_garbage_between_packets_is_counted(
                 for piece in (good[0][:7], good[0][7:] + b"\x00garbage" + good[1][:2], good[1][2:], good[2]):
                     peer.sendall(piece)
                     time.sleep(0.05)
-                got = []
-                for _, msg in source:
-                    assert msg is not None, f"only {got} came"
-                    got.append(msg.ICAO_address)
-                    if len(got) == 3:
-                        break
+                got = first_icaos(source, 3)
     assert got == [1, 2, 3]
     assert rejects.counts == {"bad_data": 1}
 

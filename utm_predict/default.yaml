@@ -66,7 +66,7 @@ rate_caps:
   # sky at once (the burst), then new traffic arrives a few aircraft a minute. Ids beyond it are
   # skipped and counted ("rate cap: new ids"), so forged addresses cannot churn the track table.
   new_ids_per_sender_per_s: 10
-  new_ids_burst: 300
+  new_ids_burst: 500        # a full track table (tracking.max_aircraft) heard at once
 
 # Where alerts go: a JSON-lines file path (appended, flushed per event), or "-" for stdout.
 alerts: "alerts.jsonl"
