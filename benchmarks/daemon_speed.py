@@ -15,8 +15,8 @@ from utm_predict import config
 from utm_predict.daemon import Daemon
 from utm_predict.core import AircraftClass
 from utm_predict.core import Observation
-from utm_predict.mavlink.source import open_source
 from utm_predict.predict.registry import load_predictor
+from utm_predict.replay import replay
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,15 +24,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def replay_throughput(tlog: Path, cfg: config.Config) -> tuple[int, float, float]:
     """(messages, seconds of wall time, seconds of message time) for a replay of `tlog`."""
     daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[])
-    source = open_source(str(tlog), daemon.rejects, caps=daemon.ingest.caps)
-    first = last = None
     started = time.perf_counter()
-    for t, msg in source:
-        first = t if first is None else first
-        last = t
-        daemon.handle(t, msg)
+    replayed = replay(tlog, daemon)
     daemon.finish()
-    return sum(daemon.messages.values()), time.perf_counter() - started, (last - first) if first else 0.0
+    span = replayed.last_time - replayed.first_time if replayed.messages else 0.0
+    return replayed.messages, time.perf_counter() - started, span
 
 
 def cycle_times(n_aircraft: int, cfg: config.Config, seconds: int = 30, seed: int = 0) -> np.ndarray:
@@ -57,7 +53,7 @@ def cycle_times(n_aircraft: int, cfg: config.Config, seconds: int = 30, seed: in
         for i, aircraft in enumerate(ids):
             daemon.tracks.update(Observation(aircraft, now - 0.5, here[i], velocity[i], "adsb",
                                              AircraftClass.UNKNOWN))
-        daemon.cycle(now)
+        daemon.run_cycle(now)
         durations.append(time.perf_counter() - started)
     # The first 11 cycles build the history; the steady state is what the daemon lives in.
     return np.array(durations[11:])

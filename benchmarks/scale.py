@@ -119,9 +119,9 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
     """Seconds of each cycle after the history has filled, with one aircraft per track (and UAS),
     the median seconds of each stage, and the median candidate pairs."""
     daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[])
-    daemon.predictor = TiledAirfields(daemon.predictor)
+    daemon.cycle.predictor = TiledAirfields(daemon.cycle.predictor)
     n, seconds, _ = tracks_km.shape
-    positions = daemon.frame_map.to_enu(tracks_km + tile_offsets_km(n, per_airfield)[:, None])  # (N, T, 3) m
+    positions = daemon.cycle.frame_map.to_enu(tracks_km + tile_offsets_km(n, per_airfield)[:, None])  # (N, T, 3) m
     classes = [AircraftClass.UNKNOWN] * n
     if uas_m is not None:
         positions = np.concatenate([positions, uas_m])
@@ -129,7 +129,7 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
     velocity = np.gradient(positions, axis=1)  # m/s: 1 s apart
     ids = [f"{0x100000 + i:06X}" for i in range(len(positions))]
     durations, stages, pairs = [], [], []
-    detector = daemon.pipeline.detector
+    detector = daemon.cycle.pipeline.detector
     for second in range(seconds):
         now = START_TIME + second
         for i, aircraft in enumerate(ids):
@@ -137,18 +137,18 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
                                              "own_uav" if classes[i] is AircraftClass.UAV else "adsb", classes[i]))
         # The daemon's cycle, stage by stage.
         started = time.perf_counter()
-        prediction = daemon.predict(now)
+        prediction = daemon.cycle.predict(daemon.ingest.snapshot(now), daemon.ingest.wind_ms)
         predicted = time.perf_counter()
-        conflicts = daemon.pipeline.detect(prediction)
+        conflicts = daemon.cycle.pipeline.detect(prediction)
         detected = time.perf_counter()
-        daemon.pipeline.update(now, conflicts, prediction)
+        daemon.cycle.pipeline.update(now, conflicts, prediction)
         finished = time.perf_counter()
         durations.append(finished - started)
         stages.append((predicted - started, detector.last_broad_s, detector.last_narrow_s, finished - detected))
         pairs.append(detector.last_candidate_pairs)
-    used = daemon.predictions.most_common()
+    used = daemon.cycle.predictions.most_common()
     print(f"  aircraft-cycles by predictor: {', '.join(f'{k} {v}' for k, v in used)}; "
-          f"alerts raised {daemon.events['raised']}", flush=True)
+          f"alerts raised {daemon.cycle.pipeline.events['raised']}", flush=True)
     median = np.median(np.array(stages[PAST_STEPS:]), axis=0)
     return (np.array(durations[PAST_STEPS:]), dict(zip(("predict", "broad", "narrow", "alerts"), median)),
             int(np.median(pairs[PAST_STEPS:])))

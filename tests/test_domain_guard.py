@@ -88,32 +88,32 @@ def test_guard_predicts_with_the_model_only_inside_its_domain_with_full_history(
 
 def test_a_reference_at_another_airfield_runs_on_constant_velocity(gmrnet, caplog) -> None:
     heathrow = config.load(overrides=["reference.lat=51.4700", "reference.lon=-0.4543", "reference.elevation_m=25"])
-    with caplog.at_level(logging.WARNING, logger="utm_predict.daemon"):
+    with caplog.at_level(logging.WARNING, logger="utm_predict.cycle"):
         daemon = Daemon(heathrow, gmrnet, sinks=[])
-    assert daemon.predictor.name == "cv" and daemon.n_samples == 1
+    assert daemon.cycle.predictor.name == "cv" and daemon.cycle.n_samples == 1
     assert any("trained at another site" in r.getMessage() and "51.470000" in r.getMessage() for r in caplog.records)
     at_kbtp = Daemon(CFG, gmrnet, sinks=[])
-    assert at_kbtp.predictor.name == "gmrnet" and at_kbtp.n_samples == CFG.samples
+    assert at_kbtp.cycle.predictor.name == "gmrnet" and at_kbtp.cycle.n_samples == CFG.samples
 
 
 def test_wind_messages_set_the_wind_along_the_model_axes() -> None:
     daemon = Daemon(CFG, ConstantVelocityPredictor(), sinks=[])
-    assert np.allclose(daemon.wind, 0.0)
+    assert np.allclose(daemon.cycle.frame_map.velocity_to_model(daemon.ingest.wind_ms), 0.0)
     # ArduPilot WIND: from the runway 26 end's direction (251.9° true), so it blows along +x.
     wind = mavlink.MAVLink_wind_message(direction=251.9, speed=8.0, speed_z=0.0)
     daemon.handle(1_767_225_600.0, wind)
-    np.testing.assert_allclose(daemon.wind, [8.0, 0.0], atol=0.05)
+    np.testing.assert_allclose(daemon.cycle.frame_map.velocity_to_model(daemon.ingest.wind_ms), [8.0, 0.0], atol=0.05)
     # WIND_COV: the air's NED velocity, 5 m/s towards the north.
     cov = mavlink.MAVLink_wind_cov_message(0, 5.0, 0.0, 0.0, 0, 0, 0, 0, 0)
     daemon.handle(1_767_225_601.0, cov)
     b = np.radians(geo.KBTP_RUNWAY_FRAME.bearing_deg)
-    np.testing.assert_allclose(daemon.wind, [5.0 * np.cos(b), 5.0 * np.sin(b)], atol=0.05)
+    np.testing.assert_allclose(daemon.cycle.frame_map.velocity_to_model(daemon.ingest.wind_ms), [5.0 * np.cos(b), 5.0 * np.sin(b)], atol=0.05)
     daemon.handle(1_767_225_602.0, mavlink.MAVLink_wind_message(direction=0.0, speed=float("nan"), speed_z=0.0))
     assert daemon.rejects.counts["wind_out_of_range"] == 1
 
 
 def test_aircraft_far_apart_are_separate_scenes_and_a_terminal_area_is_one() -> None:
-    from utm_predict.daemon import scenes
+    from utm_predict.cycle import scenes
 
     kbtp = np.array([[0.0, 0.0, 0.6], [5.0, 3.0, 0.7], [-4.0, -2.0, 0.5], [9.0, 6.0, 0.9]])  # a chain, 5-6 km links
     elsewhere = kbtp + [40.0, 0.0, 0.0]

@@ -67,7 +67,7 @@ def test_a_wind_message_with_impossible_fields_is_counted_and_the_pair_still_ale
     daemon.finish()
     assert daemon.rejects.counts["wind_out_of_range"] == 25
     assert "internal error" not in daemon.rejects.counts
-    assert np.allclose(daemon.wind, 0.0)
+    assert np.allclose(daemon.cycle.frame_map.velocity_to_model(daemon.ingest.wind_ms), 0.0)
     assert _first_raised_s(alerts_file) < LOSS_AFTER_S
 
 

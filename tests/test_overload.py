@@ -53,14 +53,14 @@ def test_a_live_daemon_whose_cycles_overrun_skips_to_the_clock_and_still_alerts(
         for icao, sign in ((0xA1B2C3, 1.0), (0x4D2F10, -1.0)):
             daemon.handle(latest[0], adsb(frame, icao, sign * (-gap / 2 + speed * k), 0.0,
                                            heading_deg=90.0 if sign > 0 else 270.0, speed_ms=speed))
-        if raised_at is None and daemon.events["raised"]:
+        if raised_at is None and daemon.cycle.pipeline.events["raised"]:
             raised_at = k
-    stats = daemon.cycle_stats
+    stats = daemon.times
     assert stats.overruns >= stats.count - 1 > 0  # all but the first, which had one aircraft and nothing to do
     assert stats.skipped > 0 and stats.count < 25  # not one cycle per second of reports, let alone per 0.1 ms
     assert daemon.tracks.track("A1B2C3").time == T0 + 24  # every report reached its track
     assert raised_at is not None and raised_at < 21.5
-    assert "cycle overruns" in daemon.status_line(1.0)
-    metrics = render(daemon)
+    assert "cycle overruns" in daemon.stats().status_line(1.0)
+    metrics = render(daemon.stats)
     assert f"utm_predict_cycle_overruns_total {float(stats.overruns)}" in metrics
     assert "utm_predict_cycles_skipped_total" in metrics

@@ -78,7 +78,7 @@ def test_extra_alert_settings_on_one_replay_match_separate_replays():
         sinks = [MemorySink() for _ in range(1 + len(extra))]
         daemon = Daemon(cfg, load_predictor("gmrnet"), sinks=[sinks[0]])
         for other, sink in zip(extra, sinks[1:]):
-            daemon.add_alert_settings(other, [sink])
+            daemon.cycle.add_alert_settings(other, [sink])
         with open_source(tlog, daemon.rejects, caps=daemon.ingest.caps) as source:
             for t, msg in source:
                 daemon.handle(t, msg)

@@ -83,13 +83,13 @@ def gmr_elsewhere(tmp_path_factory) -> Path:
 def test_a_model_runs_at_its_own_site_and_falls_back_to_cv_elsewhere(gmr_elsewhere, caplog) -> None:
     model = load_predictor("gmr", gmr_elsewhere)
     at_home = Daemon(config.load(overrides=_site_overrides(ELSEWHERE)), model, sinks=[])
-    assert at_home.predictor.name == "gmr"
+    assert at_home.cycle.predictor.name == "gmr"
     # Within the tolerance (a reference on the other threshold of the same runway) it still applies.
     near = replace(ELSEWHERE, lat=ELSEWHERE.lat + 0.01)
-    assert Daemon(config.load(overrides=_site_overrides(near)), model, sinks=[]).predictor.name == "gmr"
-    with caplog.at_level(logging.WARNING, logger="utm_predict.daemon"):
+    assert Daemon(config.load(overrides=_site_overrides(near)), model, sinks=[]).cycle.predictor.name == "gmr"
+    with caplog.at_level(logging.WARNING, logger="utm_predict.cycle"):
         at_kbtp = Daemon(config.load(), model, sinks=[])
-    assert at_kbtp.predictor.name == "cv"
+    assert at_kbtp.cycle.predictor.name == "cv"
     message = next(r.getMessage() for r in caplog.records if "another site" in r.getMessage())
     assert "40.950000, -79.780000" in message and "40.774548, -79.959237" in message
 

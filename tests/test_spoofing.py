@@ -129,4 +129,4 @@ def test_a_flood_from_one_sender_is_capped_and_the_others_still_get_through(tmp_
             daemon.handle(time, msg)
     assert daemon.rejects.counts["rate cap: sender"] == 5 * (2000 - 50)
     assert "sys7" in {t.aircraft_id for t in daemon.tracks}
-    assert daemon.cycle_stats.count >= 4
+    assert daemon.times.count >= 4

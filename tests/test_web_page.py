@@ -10,16 +10,17 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
 
 import pytest
 
-from utm_predict import config
+from utm_predict import config, geo
 from utm_predict.daemon import Daemon
 from utm_predict.predict.registry import load_predictor
-from utm_predict.web import WebServer
+from utm_predict.web import LiveView, WebServer
 
 ROOT = Path(__file__).resolve().parents[1]
 ENCOUNTER = ROOT / "replay_logs" / "encounter_7days1_g24.tlog"
@@ -155,10 +156,9 @@ def _reachable(port: int) -> bool:
 def test_a_client_that_does_not_read_is_dropped_and_the_daemon_goes_on(tmp_path) -> None:
     """Cycles keep coming while a page holds the stream open without reading it."""
     cfg = config.load(overrides=["predictor=cv"])
-    daemon = Daemon(cfg, load_predictor("cv"), sinks=[])
-    import threading
-
-    server = WebServer(daemon, threading.Lock(), "127.0.0.1", 0)
+    view = LiveView(geo.Site.from_reference(cfg.reference), mode="live")
+    daemon = Daemon(cfg, load_predictor("cv"), [view], listeners=[view.publish])
+    server = WebServer(daemon.stats, threading.Lock(), "127.0.0.1", 0, view=view)
     try:
         port = server.address[1]
         stalled = socket.socket()
@@ -167,7 +167,6 @@ def test_a_client_that_does_not_read_is_dropped_and_the_daemon_goes_on(tmp_path)
         stalled.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")  # and never reads
         _wait(lambda: server.view._clients, 5, "the stalled client to subscribe")
         from reports import T0, adsb
-        from utm_predict import geo
 
         frame = geo.Site.from_reference(cfg.reference).local_frame()
         # 150 aircraft for 300 s: tens of MB of pictures, more than any socket buffer holds.
@@ -175,7 +174,7 @@ def test_a_client_that_does_not_read_is_dropped_and_the_daemon_goes_on(tmp_path)
             for n in range(150):
                 daemon.handle(T0 + k + n / 1000, adsb(frame, 0xA00001 + n, 300.0 * (n % 15) + 10 * k,
                                                       400.0 * (n // 15), speed_ms=10.0))
-        assert daemon.cycle_stats.count >= 299
+        assert daemon.times.count >= 299
         assert server.view.dropped_clients == 1 and not server.view._clients
         stalled.close()
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as response:

@@ -110,12 +110,20 @@ class AlertEvent:
 
 
 class Sink(Protocol):
+    """Where alert events go: the alerts file, the log, COLLISION messages, the live page, a list.
+
+    A sink subclassing it inherits the defaults: notices ignored, nothing to close."""
+
     def emit(self, event: AlertEvent) -> None: ...
 
-    def close(self) -> None: ...
+    def notice(self, record: dict) -> None:
+        """A record that is no alert event (an identity conflict)."""
+
+    def close(self) -> None:
+        """The daemon stops: flush and release."""
 
 
-class MemorySink:
+class MemorySink(Sink):
     """Keeps the events in a list, for a program that scores them (benchmarks/alert_quality.py)."""
 
     def __init__(self) -> None:
@@ -137,7 +145,7 @@ def _rounded(value: float | None, digits: int) -> float | None:
 MAX_LINE_BYTES = 1 << 16
 
 
-class JsonlSink:
+class JsonlSink(Sink):
     """One JSON object per line, appended and flushed per event ("-" is stdout).
 
     An existing file is read once, line by line, when the sink opens. If its last
@@ -247,7 +255,7 @@ def _alert_record(line: str) -> dict | None:
     return record
 
 
-class LogSink:
+class LogSink(Sink):
     """One log record per event: WARNING for raised, updated and loss, INFO for cleared.
 
     Figures an event does not have (None) are left out of its line."""

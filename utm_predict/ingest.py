@@ -77,10 +77,12 @@ class Ingest:
 
     Feed it `receive(time, msg, link)` in message-time order; call `starts_recording(time)` first
     where message time may go back (a tlog of concatenated recordings): it resets the tracks.
-    `link_sources[link]`: the sources that input link may report (every one where not set).
+    `link_sources[link]`: the sources that input link may report (every one where not given;
+    `link_policy` reads them from the config).
     """
 
-    def __init__(self, cfg: Config, rejects: Rejects | None = None) -> None:
+    def __init__(self, cfg: Config, rejects: Rejects | None = None, *,
+                 link_sources: list[frozenset[str]] | None = None) -> None:
         self.cfg = cfg
         self.rejects = Rejects() if rejects is None else rejects
         self.site = geo.Site.from_reference(cfg.reference)
@@ -89,7 +91,7 @@ class Ingest:
         self.tracks = TrackTable(cfg.tracking, cfg.identity, self.rules, self.rejects)
         self.caps = RateCaps(cfg.rate_caps.per_link_per_s, cfg.rate_caps.per_sender_per_s)
         self.new_ids = NewIdCaps(cfg.rate_caps.new_ids_per_sender_per_s, cfg.rate_caps.new_ids_burst)
-        self.link_sources: list[frozenset[str]] = []
+        self.link_sources = [] if link_sources is None else list(link_sources)
         self.default_wind_ms = wind_enu(cfg.wind.from_deg, cfg.wind.speed_ms)
         self.wind_ms = self.default_wind_ms  # (east, north) of the latest usable WIND message
         self.messages: Counter[str] = Counter()

@@ -24,12 +24,18 @@ import math
 import queue
 import threading
 from collections import deque
+from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 
 import numpy as np
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
+from utm_predict import geo
+from utm_predict.alerts import Sink
+from utm_predict.cycle import CycleResult
+from utm_predict.stats import Stats
 
 log = logging.getLogger("utm_predict.web")
 
@@ -42,86 +48,88 @@ CLEARED_SHOWN = 8
 
 
 class MetricsCollector:
-    """The daemon's counters as Prometheus metric families (names as in earlier releases)."""
+    """The daemon's figures (`Stats`, read under the loop's lock) as Prometheus metric families."""
 
-    def __init__(self, daemon, lock: threading.Lock) -> None:
-        self.daemon, self.lock = daemon, lock
+    def __init__(self, stats: Callable[[], Stats], lock: threading.Lock) -> None:
+        self.stats, self.lock = stats, lock
 
     def collect(self):
         with self.lock:
-            yield from self._families(self.daemon)
-
-    @staticmethod
-    def _families(d):
-        def counter(name, text, samples, labels=()):
-            family = CounterMetricFamily(f"utm_predict_{name}", text, labels=list(labels))
-            for values, value in samples:
-                family.add_metric(list(values), value)
-            return family
-
-        def gauge(name, text, samples, labels=()):
-            family = GaugeMetricFamily(f"utm_predict_{name}", text, labels=list(labels))
-            for values, value in samples:
-                family.add_metric(list(values), value)
-            return family
-
-        now = d.now
-        stats = d.cycle_stats
-        yield counter("messages_total", "MAVLink messages read, by message type.",
-                      [((t,), n) for t, n in sorted(d.messages.items())], ["type"])
-        yield counter("rejects_total", "Input skipped, by reason.",
-                      [((r,), n) for r, n in sorted(d.rejects.counts.items())], ["reason"])
-        yield gauge("aircraft_tracked", "Aircraft with a live track.", [((), len(d.tracks))])
-        yield gauge("track_report_age_seconds", "Message time since each tracked aircraft's last report.",
-                    [((t.aircraft_id,), now - t.time) for t in sorted(d.tracks, key=lambda t: t.aircraft_id)],
-                    ["aircraft"])
-        yield counter("aircraft_seen_total", "Distinct aircraft tracked since the start.",
-                      [((), d.ingest.aircraft_seen)])
-        yield counter("tracks_fused_total", "Tracks found to be one aircraft heard on two sources, and fused.",
-                      [((), d.tracks.fusions)])
-        yield counter("identity_conflicts_total",
-                      "Ids heard from two places at once, each kept as two suspect tracks.",
-                      [((), d.tracks.identity_conflicts_total)])
-        yield counter("reports_superseded_total",
-                      "Reports of a fused track's second source not used while its own source was live.",
-                      [((), sum(d.tracks.superseded.values()))])
-        yield counter("alerts_total", "Alert events written, by event.",
-                      [((e,), d.events[e]) for e in ("raised", "updated", "loss", "cleared")], ["event"])
-        yield gauge("alerts_active", "Pairs with a raised alert that has not cleared.", [((), len(d.alerts.active))])
-        yield counter("cycles_total", "Prediction cycles run.", [((), stats.count)])
-        yield counter("cycle_overruns_total", "Cycles that took longer than the cycle period.",
-                      [((), stats.overruns)])
-        yield counter("cycles_skipped_total", "Cycles skipped to catch up after an overrun.", [((), stats.skipped)])
-        yield gauge("cycle_duration_seconds", "Wall time of a cycle over the last 10,000 cycles, by quantile.",
-                    [((str(q),), stats.percentile_ms(100 * q) / 1000.0) for q in (0.5, 0.99)], ["quantile"])
-        yield gauge("message_time_seconds", "Message time of the latest message or tick, Unix s.",
-                    [((), math.nan if now is None else now)])
-        yield gauge("predictor_info", "The trajectory predictor in use.", [((d.predictor.name,), 1)], ["predictor"])
+            stats = self.stats()
+        yield from _families(stats)
 
 
-def metrics_registry(daemon, lock: threading.Lock) -> CollectorRegistry:
+def _families(s: Stats):
+    def counter(name, text, samples, labels=()):
+        family = CounterMetricFamily(f"utm_predict_{name}", text, labels=list(labels))
+        for values, value in samples:
+            family.add_metric(list(values), value)
+        return family
+
+    def gauge(name, text, samples, labels=()):
+        family = GaugeMetricFamily(f"utm_predict_{name}", text, labels=list(labels))
+        for values, value in samples:
+            family.add_metric(list(values), value)
+        return family
+
+    yield counter("messages_total", "MAVLink messages read, by message type.",
+                  [((t,), n) for t, n in sorted(s.messages.items())], ["type"])
+    yield counter("rejects_total", "Input skipped, by reason.",
+                  [((r,), n) for r, n in sorted(s.rejects.items())], ["reason"])
+    yield gauge("aircraft_tracked", "Aircraft with a live track.", [((), s.aircraft)])
+    yield gauge("track_report_age_seconds", "Message time since each tracked aircraft's last report.",
+                [((str(a),), age) for a, age in s.report_ages_s], ["aircraft"])
+    yield counter("aircraft_seen_total", "Distinct aircraft tracked since the start.", [((), s.aircraft_seen)])
+    yield counter("tracks_fused_total", "Tracks found to be one aircraft heard on two sources, and fused.",
+                  [((), s.fusions)])
+    yield counter("identity_conflicts_total", "Ids heard from two places at once, each kept as two suspect tracks.",
+                  [((), s.identity_conflicts)])
+    yield counter("reports_superseded_total",
+                  "Reports of a fused track's second source not used while its own source was live.",
+                  [((), s.superseded)])
+    yield counter("alerts_total", "Alert events written, by event.",
+                  [((e,), n) for e, n in s.alert_events.items()], ["event"])
+    yield gauge("alerts_active", "Pairs with a raised alert that has not cleared.", [((), s.alerts_active)])
+    yield counter("cycles_total", "Prediction cycles run.", [((), s.cycles)])
+    yield counter("cycle_overruns_total", "Cycles that took longer than the cycle period.", [((), s.overruns)])
+    yield counter("cycles_skipped_total", "Cycles skipped to catch up after an overrun.", [((), s.skipped)])
+    yield gauge("cycle_duration_seconds", "Wall time of a cycle over the last 10,000 cycles, by quantile.",
+                [(("0.5",), s.cycle_p50_ms / 1000.0), (("0.99",), s.cycle_p99_ms / 1000.0)], ["quantile"])
+    yield gauge("message_time_seconds", "Message time of the latest message or tick, Unix s.",
+                [((), math.nan if s.now is None else s.now)])
+    yield gauge("predictor_info", "The trajectory predictor in use.", [((s.predictor,), 1)], ["predictor"])
+
+
+def metrics_registry(stats: Callable[[], Stats], lock: threading.Lock) -> CollectorRegistry:
     """A registry holding the daemon's metrics, read under `lock`."""
     registry = CollectorRegistry(auto_describe=False)
-    registry.register(MetricsCollector(daemon, lock))
+    registry.register(MetricsCollector(stats, lock))
     return registry
 
 
-def render_metrics(daemon, lock: threading.Lock | None = None) -> str:
+def render_metrics(stats: Callable[[], Stats], lock: threading.Lock | None = None) -> str:
     """The Prometheus text exposition of the daemon's figures."""
-    return generate_latest(metrics_registry(daemon, lock or threading.Lock())).decode()
+    return generate_latest(metrics_registry(stats, lock or threading.Lock())).decode()
 
 
-class LiveView:
-    """The latest cycle's picture for the page's clients; also an alert sink, for the alert lists."""
+def page_status(s: Stats) -> dict:
+    """The figures the page's status line shows."""
+    return {"aircraft": s.aircraft, "messages": s.messages_total, "rejects": s.rejects_total,
+            "alerts_raised": s.alert_events["raised"], "cycle_p50_ms": s.cycle_p50_ms,
+            "cycle_p99_ms": s.cycle_p99_ms, "cycle_overruns": s.overruns}
 
-    def __init__(self, daemon) -> None:
-        self.daemon = daemon
+
+class LiveView(Sink):
+    """The latest cycle's picture for the page's clients: an alert sink, for the alert lists, and
+    a cycle listener (`publish`). `mode`: "live" or "replay", as the page says."""
+
+    def __init__(self, site: geo.Site, *, mode: str) -> None:
+        self.mode = mode
         self.active: dict[tuple[str, str], dict] = {}
         self.cleared: deque[dict] = deque(maxlen=CLEARED_SHOWN)
         self._clients: list[queue.Queue] = []
         self._guard = threading.Lock()
         self.dropped_clients = 0
-        site = daemon.site
         self.site = {"lat": site.lat, "lon": site.lon, "elevation_m": site.elevation_m,
                      "runway_heading_deg": site.runway_heading_deg}
 
@@ -134,19 +142,13 @@ class LiveView:
         else:
             self.active[event.aircraft] = record
 
-    def close(self) -> None:
-        pass
-
-    def publish(self, now: float, prediction) -> None:
-        """Called by the daemon after each cycle; hands the picture to every client without waiting."""
+    def publish(self, result: CycleResult, stats: Stats) -> None:
+        """The daemon's cycle listener; hands the picture to every client without waiting."""
         with self._guard:
             if not self._clients:
                 return
-            d = self.daemon
-            status = {"aircraft": len(d.tracks), "messages": sum(d.messages.values()), "rejects": d.rejects.total,
-                      "alerts_raised": d.events["raised"], "cycle_p50_ms": d.cycle_stats.percentile_ms(50),
-                      "cycle_p99_ms": d.cycle_stats.percentile_ms(99), "cycle_overruns": d.cycle_stats.overruns}
-            picture = (now, prediction, list(self.active.values()), list(self.cleared), status, d.predictor.name)
+            picture = (result.time, result.prediction, list(self.active.values()), list(self.cleared),
+                       page_status(stats), stats.predictor, self.mode)
             for client in list(self._clients):
                 try:
                     client.put_nowait(picture)
@@ -174,7 +176,7 @@ class LiveView:
 
 def picture_json(picture) -> str:
     """One cycle as the page reads it: ENU metres, heights above the site, samples every 5 s."""
-    now, prediction, active, cleared, status, predictor = picture
+    now, prediction, active, cleared, status, predictor, mode = picture
     aircraft = []
     if prediction is not None:
         past = np.round(prediction.past_m, 1)
@@ -189,21 +191,20 @@ def picture_json(picture) -> str:
                 "samples": samples[k].tolist(),
             })
     return json.dumps({"time": now, "aircraft": aircraft, "alerts": active, "cleared": cleared,
-                       "status": status, "predictor": predictor})
+                       "status": status, "predictor": predictor, "mode": mode})
 
 
 class WebServer:
     """Serves the page, its events and /metrics at http://BIND:PORT from daemon threads until close().
 
-    `page` False serves /metrics alone (`run --metrics-port`)."""
+    `stats`: the daemon's figures, read under `lock`. Without a `view` it serves /metrics alone
+    (`run --metrics-port`); the view must be one of the daemon's sinks and cycle listeners."""
 
-    def __init__(self, daemon, lock: threading.Lock, bind: str, port: int, page: bool = True) -> None:
-        view = LiveView(daemon) if page else None
-        if view is not None:
-            daemon.alerts.sinks.append(view)
-            daemon.cycle_listeners.append(view.publish)
+    def __init__(self, stats: Callable[[], Stats], lock: threading.Lock, bind: str, port: int, *,
+                 view: LiveView | None = None) -> None:
         self.view = view
-        registry = metrics_registry(daemon, lock)
+        page = view is not None
+        registry = metrics_registry(stats, lock)
         page_bytes = resources.files("utm_predict").joinpath("web_page.html").read_bytes() if page else b""
         site_json = json.dumps(view.site) if view else "{}"
         stopping = threading.Event()

@@ -25,7 +25,7 @@ import math
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from utm_predict.alerts import AlertEvent
+from utm_predict.alerts import AlertEvent, Sink
 from utm_predict.config import AlertLevel, CollisionOutput
 from utm_predict.mavlink.source import MessageSource, MultiLinkSource, _connect
 
@@ -51,7 +51,7 @@ def threat_of(aircraft_id: str) -> tuple[int, int] | None:
     return None
 
 
-class CollisionSink:
+class CollisionSink(Sink):
     """An alert sink (emit/close, as JsonlSink) writing COLLISION packets to `link`.
 
     link: anything with write(bytes), e.g. a pymavlink connection. A failed
@@ -106,15 +106,18 @@ class CollisionSink:
 
 
 def open_sinks(output: CollisionOutput, levels: tuple[AlertLevel, ...],
-               source: MessageSource | MultiLinkSource) -> list[CollisionSink]:
+               source: MessageSource | MultiLinkSource | None) -> list[CollisionSink]:
     """The sinks `output` asks for: on its own connection, or one on each input link of a live
     `source` (each signing with its link's key, if it has one).
 
-    None (with a warning) when it asks for the input link and `source` is a tlog.
+    None (with a warning) when it asks for the input link and there is none: `source` is None
+    (a replay) or a tlog.
     """
+    if not output.enabled:
+        return []
     if output.connect is not None:
         return [CollisionSink(levels, _connect(output.connect))]
-    if source.live:  # the source closes its own links
+    if source is not None and source.live:  # the source closes its own links
         links = getattr(source, "links", [source])
         return [CollisionSink(levels, link, close_link=False, signing=getattr(link, "signing", None)) for link in links]
     log.warning("collision_output.connect is null and a replay has no link to send on: no COLLISION output")

@@ -48,10 +48,11 @@ from utm_predict.alerts import AlertEvent, MemorySink
 from utm_predict.config import Config
 from utm_predict.daemon import Daemon
 from utm_predict.mavlink.decode import Decoder
-from utm_predict.mavlink.source import TlogSource, open_source
+from utm_predict.mavlink.source import TlogSource
 from utm_predict.offline.trajair_tlog import converted
 from utm_predict.predict.registry import load_predictor
 from utm_predict.rejects import Rejects
+from utm_predict.replay import replay
 from utm_predict.tracking import PAIR_START_GRACE_S
 
 FALSE_ALERT_MARGIN = 1.5
@@ -452,13 +453,11 @@ def replay_settings(settings: list[Config], tlog: str | Path) -> tuple[float, li
     the same predictions: (wall seconds of the replay, each config's events, in order)."""
     sinks = [MemorySink() for _ in settings]
     first = settings[0]
-    daemon = Daemon(first, load_predictor(first.predictor, first.checkpoint), sinks=[sinks[0]])
+    daemon = Daemon(first, load_predictor(first.predictor, first.checkpoint), [sinks[0]])
     for cfg, sink in zip(settings[1:], sinks[1:]):
-        daemon.add_alert_settings(cfg, [sink])
+        daemon.cycle.add_alert_settings(cfg, [sink])
     started = perf_counter()
-    with open_source(str(tlog), daemon.rejects, caps=daemon.ingest.caps) as source:
-        for t, msg in source:
-            daemon.handle(t, msg)
+    replay(tlog, daemon)
     daemon.finish()
     return perf_counter() - started, [sink.events for sink in sinks]
 

@@ -17,21 +17,27 @@ from pathlib import Path
 
 import numpy as np
 
+from utm_predict.alerts import Sink
 from utm_predict.config import Config
+from utm_predict.cycle import CycleResult
 from utm_predict.daemon import Daemon
-from utm_predict.mavlink.source import open_source
 from utm_predict.predict.registry import load_predictor
+from utm_predict.replay import replay
+from utm_predict.stats import Stats
 
 
 @dataclass
-class _Encounter:
+class _Encounter(Sink):
+    """A cycle listener keeping the pair's positions and samples, and a sink of its alert events."""
+
     pair: tuple[str, str]
     times: list[float] = field(default_factory=list)
     positions: list[np.ndarray] = field(default_factory=list)  # (2, 3) ENU m per cycle with both
     samples: list[np.ndarray] = field(default_factory=list)  # (2, S, 120, 3) per cycle with both
     events: list = field(default_factory=list)
 
-    def __call__(self, now: float, prediction) -> None:
+    def __call__(self, result: CycleResult, stats: Stats) -> None:
+        now, prediction = result.time, result.prediction
         if prediction is None or not set(self.pair) <= set(prediction.ids):
             return
         index = [prediction.ids.index(a) for a in self.pair]
@@ -44,9 +50,6 @@ class _Encounter:
         if tuple(event.aircraft) == self.pair:
             self.events.append(event)
 
-    def close(self) -> None:
-        pass
-
 
 EVENT_COLOURS = {"raised": "red", "updated": "orange", "loss": "darkred"}  # cleared: grey
 
@@ -54,11 +57,8 @@ def record(cfg: Config, tlog: str | Path, pair: tuple[str, str]) -> _Encounter:
     if not Path(tlog).is_file():
         raise FileNotFoundError(f"tlog not found: {tlog}")
     encounter = _Encounter(tuple(sorted(pair)))
-    daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[encounter])
-    daemon.cycle_listeners.append(encounter)
-    with open_source(str(tlog), daemon.rejects, caps=daemon.ingest.caps) as source:
-        for time, msg in source:
-            daemon.handle(time, msg)
+    daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), [encounter], listeners=[encounter])
+    replay(tlog, daemon)
     daemon.finish()
     if not encounter.times:
         raise ValueError(f"{tlog}: {pair[0]} and {pair[1]} were never tracked at the same time")

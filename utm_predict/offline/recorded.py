@@ -28,8 +28,8 @@ from utm_predict import geo
 from utm_predict.config import Config
 from utm_predict.core import AircraftClass
 from utm_predict.ingest import Ingest
-from utm_predict.mavlink.source import open_source
 from utm_predict.offline.trajair import Windows, windows_from_rows
+from utm_predict.replay import replay
 from utm_predict.tracking import MAX_GAP_S
 
 log = logging.getLogger(__name__)
@@ -89,14 +89,14 @@ class _RowBuilder:
         self.messages = 0
         self.seconds = 0
 
-    def feed(self, time: float, msg) -> None:
+    def handle(self, time: float, msg, link: int | None = 0) -> None:
         self.messages += 1
         if self.ingest.starts_recording(time):
             self.next_second = None
             self.airspace_empty = True
         if self.ingest.now is None or time >= self.ingest.now:  # a slightly late report is applied, as the daemon does
             self._advance(time)
-        self.ingest.receive(time, msg)
+        self.ingest.receive(time, msg, 0 if link is None else link)
 
     def _advance(self, time: float) -> None:
         if self.next_second is None or (len(self.tracks) == 0 and time - self.next_second > 1):
@@ -152,13 +152,8 @@ def read_traffic(paths: Iterable[str | Path], cfg: Config, classes: Iterable[Air
     """Every kept aircraft's 1 Hz filtered positions in the recordings, as TrajAir-style rows."""
     builder = _RowBuilder(cfg, frozenset(classes))
     paths = list(paths)
-    with tqdm(desc="reading recordings", unit=" msg", unit_scale=True, mininterval=5, leave=False) as progress:
-        for number, path in enumerate(paths, 1):
-            progress.set_postfix_str(f"file {number}/{len(paths)}", refresh=False)
-            with open_source(str(path), builder.rejects, caps=builder.ingest.caps) as source:
-                for time, msg in source:
-                    builder.feed(time, msg)
-                    progress.update()
+    for path in tqdm(paths, desc="reading recordings", unit=" file", mininterval=5, leave=False):
+        replay(path, builder)
     rows = builder.rows()
     log.info("recordings: %d messages, %.1f h with traffic kept, %d aircraft, %d rows, %d rejected",
              builder.messages, builder.seconds / 3600, len(np.unique(rows[:, 2])), len(rows), builder.rejects.total)

@@ -1,0 +1,203 @@
+"""The Cycle stage: a track snapshot → predicted futures → conflicts → alert events, once a cycle.
+
+It is given, at construction, the predictor and the sinks its alert events go to; the daemon
+hands it each cycle's `TrackSnapshot` and the wind. It knows nothing of MAVLink or of message
+order (that is the Ingest stage's), nor of wall time (the daemon measures each cycle).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import label
+
+from utm_predict import geo
+from utm_predict.airspace import AirspaceRules, AirspaceState
+from utm_predict.alerts import AlertEvent, AlertManager, Sink
+from utm_predict.config import Config
+from utm_predict.conflict import Conflict, ConflictDetector
+from utm_predict.predict.base import PastBatch, Predictor
+from utm_predict.predict.cv import ConstantVelocityPredictor
+from utm_predict.predict.domain import GuardedPredictor
+from utm_predict.predict.registry import card_of
+from utm_predict.tracking import TrackSnapshot
+
+log = logging.getLogger("utm_predict.cycle")
+
+# A reference point farther than this from the site a model was trained at is another
+# airfield: the model says nothing about its traffic.
+MODEL_SITE_TOLERANCE_M = 5000.0
+# Aircraft this close (horizontally) are always neighbours in the model's scene; TrajAir's
+# scenes are one terminal area, under 12 km across.
+SCENE_CELL_KM = 12.0
+MAX_SCENE_CELLS = 1_000_000
+
+
+def scenes(now_km: np.ndarray) -> np.ndarray:
+    """(A,) scene ids: aircraft in touching SCENE_CELL_KM grid cells share one.
+
+    A model's scene is the traffic flying together (TrajAir: everything in one terminal area);
+    aircraft at two airfields far apart are two scenes, and never attend to each other. Aircraft
+    within SCENE_CELL_KM of each other always share a scene; a grid makes it linear in A.
+    """
+    if len(now_km) < 2:
+        return np.zeros(len(now_km), dtype=np.int64)
+    cell = np.floor(now_km[:, :2] / SCENE_CELL_KM).astype(np.int64)
+    cell -= cell.min(axis=0)
+    shape = tuple(cell.max(axis=0) + 1)
+    if shape[0] * shape[1] > MAX_SCENE_CELLS:  # traffic over a continent: one scene per occupied cell
+        return np.unique(cell, axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    occupied = np.zeros(shape, dtype=bool)
+    occupied[cell[:, 0], cell[:, 1]] = True
+    labels, _ = label(occupied, structure=np.ones((3, 3)))
+    return labels[cell[:, 0], cell[:, 1]].astype(np.int64)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CyclePrediction:
+    """One cycle's aircraft and their predicted futures: what conflict detection reads."""
+
+    ids: list[str]
+    positions_m: np.ndarray  # (N, 3) ENU now
+    past_m: np.ndarray  # (N, 11, 3) ENU, the last 11 s of each track at 1 Hz
+    samples_m: np.ndarray  # (N, S, 120, 3) ENU at t+1 … t+120 s
+    airspace: AirspaceState  # who is on the ground, who is manned
+    pending: np.ndarray  # (P, 2) index pairs that may be one aircraft: never compared
+    predictor_of: dict[str, str]  # aircraft → the predictor that produced its samples
+    class_of: dict[str, str]  # aircraft → its class
+
+
+@dataclass(frozen=True, kw_only=True)
+class CycleResult:
+    """What one cycle produced: its prediction (None with fewer than two aircraft) and the alert
+    events of the first alert settings."""
+
+    time: float
+    prediction: CyclePrediction | None
+    events: list[AlertEvent]
+
+
+class AlertPipeline:
+    """Conflict detection and the alert lifecycle for one config's separation minima, alert levels
+    and hysteresis (who is on the ground is the ingest's, from its own config)."""
+
+    def __init__(self, cfg: Config, sinks: list[Sink]) -> None:
+        self.detector = ConflictDetector(AirspaceRules.from_config(cfg), cfg.lookahead_s)
+        self.alerts = AlertManager(cfg.alert_levels, cfg.alert_levels_uas, cfg.hysteresis, sinks)
+        self.events: Counter[str] = Counter()
+        # Pipelines with equal keys find the same conflicts in a cycle: the cycle numbers the keys
+        # (`detection_slot`) and detects once per slot.
+        self.detection_key = (cfg.separation, cfg.separation_uas, cfg.lookahead_s)
+        self.detection_slot = 0
+
+    def detect(self, prediction: CyclePrediction | None) -> list[Conflict]:
+        if prediction is None:
+            return []
+        return self.detector.detect(prediction.ids, prediction.positions_m, prediction.samples_m,
+                                    prediction.airspace, prediction.pending)
+
+    def update(self, now: float, conflicts: list[Conflict], prediction: CyclePrediction | None) -> list[AlertEvent]:
+        if prediction is None:
+            events = self.alerts.update(now, conflicts, {})
+        else:
+            events = self.alerts.update(now, conflicts, prediction.predictor_of, prediction.class_of)
+        self.count(events)
+        return events
+
+    def count(self, events: list[AlertEvent]) -> None:
+        if events:
+            self.events.update(event.event for event in events)
+
+
+def usable_predictor(predictor: Predictor, site: geo.Site) -> tuple[Predictor, object | None]:
+    """The predictor and its card, or constant velocity where the model was trained at another site."""
+    card = card_of(predictor)
+    if card is None:
+        return predictor, None
+    off_m = card.site.distance_m(site)
+    if off_m > MODEL_SITE_TOLERANCE_M:
+        log.warning("the %s model was trained at another site (%s) than the configured reference (%s), "
+                    "%.0f km away: predicting every aircraft with constant velocity until a model trained "
+                    "here is configured", predictor.name, card.site.describe(), site.describe(), off_m / 1000.0)
+        return ConstantVelocityPredictor(), None
+    return predictor, card
+
+
+class Cycle:
+    """Predict every tracked aircraft, detect conflicts, and run the alert lifecycle.
+
+    `sinks` receive the alert events of `cfg`'s alert settings; `add_alert_settings` adds further
+    settings alerting on the same predictions (one replay compares many)."""
+
+    def __init__(self, cfg: Config, predictor: Predictor, sinks: list[Sink]) -> None:
+        site = geo.Site.from_reference(cfg.reference)
+        model, card = usable_predictor(predictor, site)
+        # A model sees the traffic in the frame it was trained in; cv in the configured site's.
+        self.frame_map = geo.FrameMap.between(site.local_frame(), (card.site if card else site).runway_frame())
+        self.predictor = GuardedPredictor(model, card.domain if card else None)
+        self.card = card
+        self.pipeline = AlertPipeline(cfg, sinks)
+        self.extra_pipelines: list[AlertPipeline] = []
+        # Pipelines whose detection keys are equal share one detection per cycle; the key is hashed
+        # here once, not per pipeline per cycle.
+        self._detection_slots = {self.pipeline.detection_key: self.pipeline.detection_slot}
+        self.rng = np.random.default_rng(cfg.seed)
+        self.n_samples = cfg.samples if self.predictor.model.stochastic else 1
+        self.predictions: Counter[str] = Counter()  # aircraft-cycles predicted, by predictor
+
+    @property
+    def pipelines(self) -> tuple[AlertPipeline, ...]:
+        return (self.pipeline, *self.extra_pipelines)
+
+    def add_alert_settings(self, cfg: Config, sinks: list[Sink]) -> AlertPipeline:
+        """Also detect conflicts and alert with `cfg`'s separation, alert levels, hysteresis and lookahead."""
+        pipeline = AlertPipeline(cfg, sinks)
+        pipeline.detection_slot = self._detection_slots.setdefault(pipeline.detection_key,
+                                                                   len(self._detection_slots))
+        self.extra_pipelines.append(pipeline)
+        return pipeline
+
+    def predict(self, snapshot: TrackSnapshot, wind_enu_ms: np.ndarray) -> CyclePrediction | None:
+        """Every tracked aircraft's future, or None with fewer than two aircraft (no pair to check).
+
+        `wind_enu_ms`: the wind of the moment, (east, north) m/s."""
+        if len(snapshot.ids) < 2:
+            return None
+        past_km = self.frame_map.to_model(snapshot.positions)
+        wind = np.broadcast_to(self.frame_map.velocity_to_model(wind_enu_ms), (len(snapshot.ids), past_km.shape[1], 2))
+        batch = PastBatch(past_km, np.ascontiguousarray(wind), scenes(past_km[:, -1]))
+        samples_km, used = self.predictor.predict(batch, snapshot.complete, snapshot.classes, self.n_samples,
+                                                  self.rng)
+        self.predictions.update(used)
+        return CyclePrediction(
+            ids=snapshot.ids, positions_m=snapshot.positions[:, -1], past_m=snapshot.positions,
+            samples_m=self.frame_map.to_enu(samples_km), airspace=snapshot.airspace, pending=snapshot.pending,
+            predictor_of=dict(zip(snapshot.ids, used)),
+            class_of={a: c.value for a, c in zip(snapshot.ids, snapshot.classes)})
+
+    def run(self, now: float, snapshot: TrackSnapshot, wind_enu_ms: np.ndarray) -> CycleResult:
+        prediction = self.predict(snapshot, wind_enu_ms)
+        conflicts = [self.pipeline.detect(prediction)]
+        events = self.pipeline.update(now, conflicts[0], prediction)
+        for pipeline in self.extra_pipelines:
+            if pipeline.detection_slot == len(conflicts):  # slots are numbered in order of first use
+                conflicts.append(pipeline.detect(prediction))
+            pipeline.update(now, conflicts[pipeline.detection_slot], prediction)
+        return CycleResult(time=now, prediction=prediction, events=events)
+
+    def notice(self, record: dict) -> None:
+        """A record that is no alert (an identity conflict) to the first settings' sinks."""
+        for sink in self.pipeline.alerts.sinks:
+            sink.notice(record)
+
+    def clear_all(self, now: float | None) -> None:
+        """The recording ended (message time went back): its alerts clear."""
+        for pipeline in self.pipelines:
+            pipeline.count(pipeline.alerts.clear_all(now))
+
+    def close(self, now: float) -> None:
+        for pipeline in self.pipelines:
+            pipeline.alerts.close(now)
