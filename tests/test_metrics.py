@@ -2,12 +2,8 @@
 
 from __future__ import annotations
 
-import os
 import re
-import signal
 import socket
-import subprocess
-import sys
 import time
 import urllib.error
 import urllib.request
@@ -49,16 +45,12 @@ def scrape(port: int, timeout_s: float = 30.0) -> dict[tuple[str, tuple], float]
 
 
 @pytest.mark.slow
-def test_metrics_count_messages_rejects_tracks_and_predictor(tmp_path: Path, free_port) -> None:
+def test_metrics_count_messages_rejects_tracks_and_predictor(tmp_path: Path, free_port, live_daemon) -> None:
     frame = geo.LocalFrame(CFG.reference.lat, CFG.reference.lon, CFG.reference.elevation_m)
     udp, http = free_port(), free_port(socket.SOCK_STREAM)
-    daemon = subprocess.Popen(
-        [sys.executable, "-m", "utm_predict.cli", "run", "--connect", f"udpin:127.0.0.1:{udp}",
-         "--metrics-port", str(http), "--alerts", str(tmp_path / "alerts.jsonl"), "--set", "predictor=cv"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        scrape(http)  # up, so the UDP socket is bound too
+    daemon = live_daemon("--connect", f"udpin:127.0.0.1:{udp}", "--metrics-port", str(http),
+                         "--alerts", str(tmp_path / "alerts.jsonl"), "--set", "predictor=cv")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
         lat, lon, alt = (float(v) for v in frame.to_wgs84(np.array([2000.0, 0.0, 500.0])))
         for k in range(3):
             sender.sendto(encode_adsb_vehicle(0xA1B2C3, lat, lon + k * 1e-4, alt, heading_deg=90.0, speed_ms=8.5),
@@ -73,11 +65,8 @@ def test_metrics_count_messages_rejects_tracks_and_predictor(tmp_path: Path, fre
         figures = scrape(http)
         with pytest.raises(urllib.error.HTTPError):
             urllib.request.urlopen(f"http://127.0.0.1:{http}/other", timeout=5)
-    finally:
-        sender.close()
-        daemon.send_signal(signal.SIGINT)
-        _, err = daemon.communicate(timeout=30)
-    assert daemon.returncode == 0, err
+    log = daemon.stop()
+    assert daemon.returncode == 0, log
 
     assert figures[("utm_predict_messages_total", (("type", "ADSB_VEHICLE"),))] == 4
     assert figures[("utm_predict_messages_total", (("type", "GLOBAL_POSITION_INT"),))] == 3

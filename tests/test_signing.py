@@ -5,11 +5,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import os
-import signal
 import socket
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -228,7 +224,7 @@ def test_max_future_s_is_read_per_link(tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_a_real_signed_pair_is_alerted_on_time_after_every_lock_out_attack(tmp_path, free_port) -> None:
+def test_a_real_signed_pair_is_alerted_on_time_after_every_lock_out_attack(tmp_path, free_port, live_daemon) -> None:
     """`utm-predict run` on a signed link: a forged packet a year ahead under the real sender's ids,
     a correctly signed one a year ahead, and forgeries over all 256 link ids, then the real sender's
     head-on pair, which must be alerted before it loses separation."""
@@ -241,17 +237,12 @@ def test_a_real_signed_pair_is_alerted_on_time_after_every_lock_out_attack(tmp_p
     settings = tmp_path / "site.yaml"
     settings.write_text(f'links:\n  "{url}": {{signing_key: "{_key_file(tmp_path)}", require_signed: true}}\n')
     alerts = tmp_path / "alerts.jsonl"
-    daemon = subprocess.Popen([sys.executable, "-m", "utm_predict.cli", "run", "--config", str(settings),
-                               "--connect", url, "--alerts", str(alerts), "--set", "predictor=cv"],
-                              stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    daemon = live_daemon("--config", str(settings), "--connect", url, "--alerts", str(alerts), "--set", "predictor=cv")
     real = _packer(KEY)
     raised = None
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
         sender.connect(("127.0.0.1", port))
         try:
-            for line in daemon.stderr:
-                if "listening on" in line:
-                    break
             sender.send(_adsb(_at(_packer(WRONG_KEY), time.time() + YEAR_S), 0xBAD001))
             sender.send(_adsb(_at(_packer(KEY), time.time() + YEAR_S), 0xBAD002))
             forger = _packer(WRONG_KEY)
@@ -273,9 +264,7 @@ def test_a_real_signed_pair_is_alerted_on_time_after_every_lock_out_attack(tmp_p
                 raised = next((json.loads(line) for line in lines if '"raised"' in line), None)
                 time.sleep(0.5)
         finally:
-            daemon.send_signal(signal.SIGINT)
-            err = daemon.stderr.read()
-            daemon.wait(timeout=30)
+            err = daemon.stop()
     assert daemon.returncode == 0, err
     assert raised is not None and raised["aircraft"] == ["4D2F10", "A1B2C3"], err
     assert "signature from the future: 1" in err and "bad signature: 257" in err

@@ -267,7 +267,6 @@ def run_live(cfg: Config, record: str | Path | None = None) -> int:
         if _listens_on_every_interface(url):
             log.warning("listening on every network interface (%s): anyone who can reach that port can send "
                         "traffic reports; prefer a loopback address behind a MAVLink router, or firewall it", url)
-    log.info("listening on %s with predictor %s", ", ".join(cfg.connect), daemon.cycle.predictor.name)
     # Held while a message is handled, so that the page and /metrics read between messages.
     lock = threading.Lock()
     servers: list[WebServer] = []
@@ -275,6 +274,8 @@ def run_live(cfg: Config, record: str | Path | None = None) -> int:
     messages_at_status = 0
     try:
         servers = open_servers(cfg, daemon.stats, view, lock)
+        # Last: every link is bound and every server up, so nothing sent or asked after this line is lost.
+        log.info("listening on %s with predictor %s", ", ".join(cfg.connect), daemon.cycle.predictor.name)
         for time, msg, link in source:
             if stop.event.is_set():
                 break
