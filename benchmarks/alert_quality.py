@@ -50,14 +50,12 @@ class Variant:
 
     def apply(self, cfg: config.Config) -> config.Config:
         first, *later = cfg.alert_levels
-        levels = (dataclasses.replace(first, min_probability=self.cutoff, max_time_to_los_s=self.horizon_s),
-                  *(dataclasses.replace(level, min_probability=max(level.min_probability, self.cutoff),
-                                        max_time_to_los_s=min(level.max_time_to_los_s, self.horizon_s))
+        levels = (first.replaced(min_probability=self.cutoff, max_time_to_los_s=self.horizon_s),
+                  *(level.replaced(min_probability=max(level.min_probability, self.cutoff),
+                                   max_time_to_los_s=min(level.max_time_to_los_s, self.horizon_s))
                     for level in later))
-        hysteresis = dataclasses.replace(cfg.hysteresis, clear_after_s=self.clear_after_s,
-                                         raise_after_s=self.raise_after_s)
-        return dataclasses.replace(cfg, separation=THRESHOLDS[self.thresholds], alert_levels=levels,
-                                   hysteresis=hysteresis)
+        hysteresis = cfg.hysteresis.replaced(clear_after_s=self.clear_after_s, raise_after_s=self.raise_after_s)
+        return cfg.replaced(separation=THRESHOLDS[self.thresholds], alert_levels=levels, hysteresis=hysteresis)
 
 
 def pooled(scores: list[alert_quality.AlertScore]) -> dict:
@@ -117,7 +115,7 @@ def main() -> int:
     for subset, tlog, truth in alert_quality.trajair_recordings(base, args.data, args.subsets.split(","), args.split,
                                                                 args.tlogs):
         for predictor in predictors:
-            cfg = dataclasses.replace(base, predictor=predictor)
+            cfg = base.replaced(predictor=predictor)
             wall, events = alert_quality.replay_settings([v.apply(cfg) for v in variants], tlog)
             print(f"{subset} {predictor}: replay {wall:.0f} s", flush=True)
             for variant, variant_events in zip(variants, events):

@@ -71,8 +71,8 @@ class Rule:
     cutoff: float
 
     def apply(self, cfg: config.Config) -> config.Config:
-        level = (config.AlertLevel(RULE_LEVEL, self.cutoff, self.horizon_s),)
-        return dataclasses.replace(cfg, alert_levels=level, alert_levels_uas=level)
+        level = (config.AlertLevel(name=RULE_LEVEL, min_probability=self.cutoff, max_time_to_los_s=self.horizon_s),)
+        return cfg.replaced(alert_levels=level, alert_levels_uas=level)
 
 
 def figures(scores: list[alert_quality.AlertScore]) -> dict:
@@ -266,7 +266,7 @@ def main() -> int:
     recordings = alert_quality.trajair_recordings(base, args.data, args.subsets.split(","), args.split, args.tlogs)
     for subset, tlog, truth in recordings:
         for predictor in predictors:
-            cfg = dataclasses.replace(base, predictor=predictor, checkpoint=checkpoints.get(predictor))
+            cfg = base.replaced(predictor=predictor, checkpoint=checkpoints.get(predictor))
             wall, (own_events, *events) = alert_quality.replay_settings([cfg, *(r.apply(cfg) for r in rules)], tlog)
             walls[predictor] += wall
             for k, (rule, rule_events) in enumerate(zip(rules, events)):
@@ -301,8 +301,8 @@ def write(out: Path, split: str, subsets: list[str], commands: list[str], curves
     out.with_suffix(".md").write_text(markdown(split, curves, own, chosen, base, commands, walls))
     out.with_suffix(".json").write_text(json.dumps(
         {"split": split, "subsets": subsets, "commands": commands,
-         "thresholds_m": dataclasses.asdict(THRESHOLDS), "samples": base.samples,
-         "levels": [dataclasses.asdict(lv) for lv in base.alert_levels], "level_bands_s": LEVEL_BANDS,
+         "thresholds_m": THRESHOLDS.model_dump(), "samples": base.samples,
+         "levels": [lv.model_dump() for lv in base.alert_levels], "level_bands_s": LEVEL_BANDS,
          "chosen": chosen, "config_levels": own, "curves": curves, "replay_wall_s": walls}, indent=1) + "\n")
     plot(curves, base.alert_levels, out.with_suffix(".png"), f"TrajAir {split}, 1 nmi / 500 ft")
     print(out.with_suffix(".md").read_text())

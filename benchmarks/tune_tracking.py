@@ -25,7 +25,6 @@ first 10 s), the RMS velocity error, and the mean normalised innovation squared
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -151,8 +150,8 @@ def main() -> None:
     for sh, sv in [(base.measurement_noise_horizontal_m, base.measurement_noise_vertical_m), (15.0, 10.0)]:
         measured = [p + rng.normal(size=p.shape) * [sh, sh, sv] for p in truth]
         for qh, qv in [(1.0, 0.25), (2.0, 0.5), (3.0, 0.75), (4.0, 1.0), (6.0, 1.5)]:
-            tr = dataclasses.replace(base, measurement_noise_horizontal_m=sh, measurement_noise_vertical_m=sv,
-                                     process_noise_horizontal_ms2=qh, process_noise_vertical_ms2=qv)
+            tr = base.replaced(measurement_noise_horizontal_m=sh, measurement_noise_vertical_m=sv,
+                               process_noise_horizontal_ms2=qh, process_noise_vertical_ms2=qv)
             r = run_filter(tr, cfg, measured, list(truth), list(velocity))
             print(f"{sh:5.1f} {sv:5.1f} {qh:5.2f} {qv:5.2f} | {rms_h(r['raw']):6.1f} {rms_h(r['filtered']):6.1f} "
                   f"{rms_h(r['velocity']):6.2f} | {rms_v(r['raw']):6.1f} {rms_v(r['filtered']):6.1f} "
@@ -174,7 +173,7 @@ def main() -> None:
             measured.append(z)
         for sigma_v in (3.0, 5.0, 10.0):
             for qv in (0.25, 0.75, 1.5):
-                tr = dataclasses.replace(base, measurement_noise_vertical_m=sigma_v, process_noise_vertical_ms2=qv)
+                tr = base.replaced(measurement_noise_vertical_m=sigma_v, process_noise_vertical_ms2=qv)
                 r = run_filter(tr, cfg, measured, list(truth), list(velocity))
                 print(f"{grid_ft:4d}ft {sigma_v:5.1f} {qv:9.2f} | {rms_v(r['raw']):6.1f} {rms_v(r['filtered']):6.1f} "
                       f"{rms_v(r['velocity']):6.2f}")
@@ -187,8 +186,8 @@ def main() -> None:
           f"{'innov v':>7} {'loglik v':>8} {'NIS v':>5} | gated")
     for sigma_h, sigma_v in [(4.0, 3.0), (6.0, 5.0), (8.0, 7.0), (15.0, 10.0)]:
         for qh, qv in [(1.0, 0.25), (2.0, 0.5), (3.0, 0.75), (5.0, 1.0)]:
-            tr = dataclasses.replace(base, measurement_noise_horizontal_m=sigma_h, measurement_noise_vertical_m=sigma_v,
-                                     process_noise_horizontal_ms2=qh, process_noise_vertical_ms2=qv)
+            tr = base.replaced(measurement_noise_horizontal_m=sigma_h, measurement_noise_vertical_m=sigma_v,
+                               process_noise_horizontal_ms2=qh, process_noise_vertical_ms2=qv)
             r = run_filter(tr, cfg, raw)
             print(f"{sigma_h:5.1f} {qh:5.2f} {sigma_v:5.1f} {qv:5.2f} | {rms_h(r['innovation']):7.1f} "
                   f"{r['loglik_h']:8.2f} {r['nis_h']:5.2f} | {rms_v(r['innovation']):7.1f} {r['loglik_v']:8.2f} "

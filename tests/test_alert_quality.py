@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import subprocess
@@ -82,9 +81,10 @@ def test_episode_detection_lead_time_and_false_alerts(truth: Path, tmp_path: Pat
     assert result.false_alerts_per_flight_hour == pytest.approx(2 / (AIRBORNE_SECONDS / 3600))
 
 
-THREE_LEVELS = dataclasses.replace(CFG, alert_levels=(
-    config.AlertLevel("advisory", 0.4, 60), config.AlertLevel("caution", 0.4, 25),
-    config.AlertLevel("warning", 0.96, 10)))
+THREE_LEVELS = CFG.replaced(alert_levels=(
+    config.AlertLevel(name="advisory", min_probability=0.4, max_time_to_los_s=60),
+    config.AlertLevel(name="caution", min_probability=0.4, max_time_to_los_s=25),
+    config.AlertLevel(name="warning", min_probability=0.96, max_time_to_los_s=10)))
 
 
 def test_each_level_is_scored_from_when_the_alert_reached_it(truth: Path) -> None:

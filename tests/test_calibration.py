@@ -192,7 +192,7 @@ def test_reliability_plot_only_where_asked(tmp_path):
 
 def test_uses_its_own_separation_minima():
     w = head_on()
-    tight = {"tight": Separation(150.0, 10.0)}  # the gap is 200 m at t+38 s, 100 m at t+39 s
+    tight = {"tight": Separation(horizontal_m=150.0, vertical_m=10.0)}  # the gap is 200 m at t+38 s, 100 m at t+39 s
     within_38, within_39 = collect(w, cv_samples(w), horizons=(38, 39), thresholds=tight)
     assert (within_38.losses, within_39.losses) == (0, 1)
     assert within_38.brier == within_39.brier == 0.0

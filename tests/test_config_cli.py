@@ -141,3 +141,90 @@ def test_an_unknown_option_is_refused_before_any_data_is_read(tmp_path: Path, ca
     assert "\n" not in error and "colours" in error and valid in error
     assert main(args) == 2  # without it, the missing data is what is refused
     assert "missing" in capsys.readouterr().err
+
+
+def _schema_keys(model: type[config.Settings], prefix: str = "") -> set[str]:
+    """Every dotted setting of a schema section; a field holding a section is walked into."""
+    keys = set()
+    for name, field in model.model_fields.items():
+        if isinstance(field.annotation, type) and issubclass(field.annotation, config.Settings):
+            keys |= _schema_keys(field.annotation, f"{prefix}{name}.")
+        else:
+            keys.add(prefix + name)
+    return keys
+
+
+def _mapping_keys(mapping: dict, schema: type[config.Settings], prefix: str = "") -> set[str]:
+    keys = set()
+    for name, value in mapping.items():
+        field = schema.model_fields.get(name)
+        section = field is not None and isinstance(field.annotation, type) and issubclass(field.annotation,
+                                                                                           config.Settings)
+        keys |= _mapping_keys(value, field.annotation, f"{prefix}{name}.") if section else {prefix + name}
+    return keys
+
+
+def test_default_yaml_gives_every_setting_of_the_schema_and_nothing_else() -> None:
+    defaults = config.default_mapping()
+    assert _mapping_keys(defaults, config.Config) == _schema_keys(config.Config)
+    assert config.Config.model_validate(defaults) == config.load()
+
+
+def _sections(model: type[config.Settings]) -> set[type[config.Settings]]:
+    """A section and every section its fields hold, also inside tuples and mappings (levels, links)."""
+    found = {model}
+    for field in model.model_fields.values():
+        for inner in [field.annotation, *getattr(field.annotation, "__args__", ())]:
+            if isinstance(inner, type) and issubclass(inner, config.Settings) and inner not in found:
+                found |= _sections(inner)
+    return found
+
+
+def test_every_setting_has_a_description() -> None:
+    sections = _sections(config.Config)
+    assert {config.AlertLevel, config.Link, config.Tracking} <= sections
+    undocumented = [f"{s.__name__}.{n}" for s in sections for n, f in s.model_fields.items() if not f.description]
+    assert undocumented == []
+
+
+def test_settings_are_built_by_keyword_and_refuse_unknown_keys() -> None:
+    tracking = config.load().tracking
+    with pytest.raises(TypeError):
+        config.Separation(600.0, 75.0)  # type: ignore[misc]
+    assert tracking.replaced(max_aircraft=3).max_aircraft == 3
+    with pytest.raises(ValueError, match="max_aircraft"):
+        tracking.replaced(max_aircraft=1)
+    with pytest.raises(ValueError, match="colour"):
+        config.Separation(horizontal_m=600.0, vertical_m=75.0, colour=3)
+
+
+def test_a_link_reads_its_key_file_and_a_required_signature_needs_one(tmp_path: Path) -> None:
+    key = tmp_path / "gcs.key"
+    key.write_text("00" * 32)
+    key.chmod(0o600)
+    user = tmp_path / "links.yaml"
+    user.write_text(f'links:\n  "udpin:127.0.0.1:14551": {{sources: [own_uav], signing_key: {key}, '
+                    f'require_signed: true}}\n')
+    link = config.load(user).links["udpin:127.0.0.1:14551"]
+    assert link.sources == frozenset({"own_uav"}) and link.signing_key == bytes(32) and link.require_signed
+    user.write_text('links:\n  "udpin:127.0.0.1:14551": {require_signed: true}\n')
+    with pytest.raises(config.ConfigError) as refused:
+        config.load(user)
+    assert str(refused.value) == "config key \"links['udpin:127.0.0.1:14551'].require_signed\" needs signing_key " \
+                                 "on the same link"
+
+
+@pytest.mark.parametrize("override, message", [
+    ("tracking.drop_after_s=-1", "config key 'tracking.drop_after_s' must be > 0, got -1"),
+    ("tracking.max_aircraft=2.5", "config key 'tracking.max_aircraft' must be a valid integer, got 2.5"),
+    ("samples=true", "config key 'samples' must be a valid integer, got True"),
+    ("tracking.max_report_age_s=20",
+     "config key 'tracking.max_report_age_s' must be below 'tracking.drop_after_s' (10), got 20"),
+    ("identity.same_aircraft=[[sys1, sys1]]",
+     "config key 'identity.same_aircraft[0]' must be two different aircraft ids, got [sys1, sys1]"),
+    ("identity.default_accuracy_m.adsb=0", "config key 'identity.default_accuracy_m.adsb' must be > 0, got 0"),
+])
+def test_a_bad_value_is_named_by_its_dotted_key_in_one_line(override: str, message: str) -> None:
+    with pytest.raises(config.ConfigError) as refused:
+        config.load(overrides=[override])
+    assert str(refused.value) == message

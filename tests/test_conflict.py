@@ -22,7 +22,8 @@ UAS_H, UAS_V = 76.2, 30.5
 
 
 def _detector() -> ConflictDetector:
-    return ConflictDetector(AirspaceRules(Separation(H, V), Separation(UAS_H, UAS_V), config.load().ground),
+    return ConflictDetector(AirspaceRules(Separation(horizontal_m=H, vertical_m=V),
+                                          Separation(horizontal_m=UAS_H, vertical_m=UAS_V), config.load().ground),
                             LOOKAHEAD)
 
 

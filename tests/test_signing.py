@@ -80,7 +80,8 @@ def _signed_link(port: int, require_signed: bool, max_future_s: float = 60.0):
     url = f"udpin:127.0.0.1:{port}"
     rejects = Rejects()
     source = MultiLinkSource([url], rejects,
-                             links={url: Link(frozenset({"adsb"}), KEY, require_signed, max_future_s)})
+                             links={url: Link(sources=frozenset({"adsb"}), signing_key=KEY,
+                                                   require_signed=require_signed, max_future_s=max_future_s)})
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sender.settimeout(5)
     sender.connect(("127.0.0.1", port))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -21,7 +20,7 @@ T0 = 1_767_225_600.0
 
 def _table(max_aircraft: int | None = None) -> tuple[TrackTable, Rejects]:
     rejects = Rejects()
-    tracking = CFG.tracking if max_aircraft is None else replace(CFG.tracking, max_aircraft=max_aircraft)
+    tracking = CFG.tracking if max_aircraft is None else CFG.tracking.replaced(max_aircraft=max_aircraft)
     return TrackTable(tracking, CFG.identity, AirspaceRules.from_config(CFG), rejects), rejects
 
 

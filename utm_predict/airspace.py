@@ -115,8 +115,8 @@ class AirspaceRules:
         self.separation_uas = separation_uas
         self.ground = ground
         # The broad phase needs one volume that holds both.
-        self.widest = Separation(max(separation.horizontal_m, separation_uas.horizontal_m),
-                                 max(separation.vertical_m, separation_uas.vertical_m))
+        self.widest = Separation(horizontal_m=max(separation.horizontal_m, separation_uas.horizontal_m),
+                                 vertical_m=max(separation.vertical_m, separation_uas.vertical_m))
 
     @classmethod
     def from_config(cls, cfg: Config) -> "AirspaceRules":

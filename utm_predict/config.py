@@ -1,20 +1,27 @@
-"""YAML configuration → frozen, validated dataclasses.
+"""YAML configuration → one frozen, validated settings schema.
 
 The packaged `default.yaml` holds every key; a user file and `--set KEY=VALUE`
 overrides are laid over it. Unknown keys and bad values raise `ConfigError`
 naming the dotted key, which the CLI prints as one line and exits 2.
+
+Each setting is declared once below, as a field of a pydantic model: its type,
+its bounds and a one-line description. Pydantic because it checks types and
+bounds from that one declaration, reports each failure with its location in
+the input (the dotted key of the message), can write the schema out as JSON
+Schema for editors and documentation, and is a widely used, maintained library.
 """
 
 from __future__ import annotations
 
 import copy
-import math
-from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import yaml
+from pydantic import (BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator,
+                      model_validator)
+from typing_extensions import Self
 
 from utm_predict.keyfile import read_key
 from utm_predict.predict.registry import daemon_names
@@ -24,146 +31,239 @@ class ConfigError(ValueError):
     """A bad configuration: the message names the key or the file."""
 
 
-@dataclass(frozen=True)
-class Reference:
-    lat: float
-    lon: float
-    elevation_m: float
-    runway_heading_deg: float  # true bearing of the runway from the threshold at (lat, lon)
-    geoid_height_m: float  # WGS84 ellipsoid height of mean sea level at the reference
-    area_radius_km: float  # reports farther from the reference are not this site's traffic
+class _Rule(ValueError):
+    """A rule between settings is broken; `key` is the setting it names (its location parts), within the
+    model checking it."""
+
+    def __init__(self, key: tuple[str | int, ...], message: str) -> None:
+        super().__init__(message)
+        self.key = key
 
 
-@dataclass(frozen=True)
-class Separation:
-    horizontal_m: float
-    vertical_m: float
-
-
-@dataclass(frozen=True)
-class AlertLevel:
-    name: str
-    min_probability: float
-    max_time_to_los_s: float
-    # The budget the offline selection of this level's horizon and probability kept within: false
-    # alerts per hour of recording. A record of how the level was chosen; the daemon does not read it.
-    false_alerts_per_h: float | None = None
-
-
-@dataclass(frozen=True)
-class Hysteresis:
-    clear_probability_factor: float
-    clear_after_s: float
-    raise_after_s: float
-
-
-@dataclass(frozen=True)
-class Ground:
-    max_speed_ms: float
-    max_height_m: float
-    rotorcraft_max_speed_ms: float
-
-
-@dataclass(frozen=True)
-class Identity:
-    same_aircraft: tuple[tuple[str, str], ...]  # (kept id, id folded into it)
-    auto_fuse: bool
-    fuse_horizontal_m: float
-    fuse_vertical_m: float
-    fuse_speed_ms: float
-    fuse_after_s: float
-    # 95 % horizontal position error of a report that declares none, by source (adsb, own_uav, remote_id)
-    default_accuracy_m: dict[str, float]
-
-
-@dataclass(frozen=True)
-class Tracking:
-    drop_after_s: float
-    gate_speed_ms: float
-    max_report_age_s: float
-    min_height_m: float
-    max_aircraft: int  # tracks at once; beyond it new, unconfirmed or grounded tracks give way (airspace rule 6)
-    measurement_noise_horizontal_m: float
-    measurement_noise_vertical_m: float
-    process_noise_horizontal_ms2: float
-    process_noise_vertical_ms2: float
-
-
-@dataclass(frozen=True)
-class Wind:
-    from_deg: float
-    speed_ms: float
-
-
-@dataclass(frozen=True)
-class CollisionOutput:
-    enabled: bool
-    connect: str | None  # None: the input link of `run`
-
-
-@dataclass(frozen=True)
-class Metrics:
-    port: int | None  # None: no metrics endpoint
-    bind: str
-
-
-@dataclass(frozen=True)
-class RateCapsConfig:
-    per_link_per_s: float
-    per_sender_per_s: float
-    new_ids_per_sender_per_s: float  # aircraft ids a sender may introduce a second, after its burst
-    new_ids_burst: float
-
-
-@dataclass(frozen=True)
-class Web:
-    port: int | None  # None: no live page
-    bind: str
-
+# Numbers as YAML writes them: an integer is a number, true is not, and nor is a quoted "3".
+Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+Whole = Annotated[int, Field(strict=True)]
+Flag = Annotated[bool, Field(strict=True)]
+Text = Annotated[str, Field(strict=True, min_length=1)]
+Port = Annotated[int, Field(strict=True, ge=1, le=65535)]
 
 SOURCES = ("adsb", "own_uav", "remote_id")
+Source = Literal[SOURCES]  # type: ignore[valid-type]
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+PredictorName = Literal[tuple(daemon_names())]  # type: ignore[valid-type]
 
 
-@dataclass(frozen=True)
-class Link:
+def _aircraft_id(value: Any) -> Any:
+    """ICAO addresses are written as 6 upper-case hex digits; YAML may read one as a number."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = str(value)
+    if isinstance(value, str) and len(value) == 6 and all(c in "0123456789abcdefABCDEF" for c in value):
+        return value.upper()
+    return value
+
+
+AircraftId = Annotated[Text, BeforeValidator(_aircraft_id)]
+
+
+class Settings(BaseModel):
+    """A frozen section of the configuration: keyword construction only, unknown keys refused."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    def replaced(self, **changes: Any) -> Self:
+        """A copy with `changes`, validated again as a whole (`model_copy` would not check them)."""
+        return type(self).model_validate({**self.model_dump(), **changes})
+
+
+class Reference(Settings):
+    lat: Number = Field(ge=-90.0, le=90.0, description="latitude of the runway threshold, degrees north")
+    lon: Number = Field(ge=-180.0, le=180.0, description="longitude of the runway threshold, degrees east")
+    elevation_m: Number = Field(ge=-500.0, le=9000.0, description="threshold elevation above mean sea level, m")
+    runway_heading_deg: Number = Field(ge=0.0, le=360.0,
+                                       description="true bearing of the runway from the threshold, degrees")
+    geoid_height_m: Number = Field(ge=-120.0, le=100.0,
+                                   description="height of mean sea level above the WGS84 ellipsoid here, m")
+    area_radius_km: Number = Field(gt=0.0, le=2000.0,
+                                   description="reports farther than this from the reference are rejected, km")
+
+
+class Separation(Settings):
+    horizontal_m: Number = Field(gt=0.0, description="horizontal distance under which separation is lost, m")
+    vertical_m: Number = Field(gt=0.0, description="vertical distance under which separation is lost, m")
+
+
+class AlertLevel(Settings):
+    name: Text = Field(description="the level's name, as alerts report it")
+    min_probability: Number = Field(gt=0.0, le=1.0,
+                                    description="share of sample pairs losing separation in time that meets it")
+    max_time_to_los_s: Number = Field(ge=0.0, description="losses of separation later than this never count, s")
+    # A record of how the level was chosen; the daemon does not read it.
+    false_alerts_per_h: Number | None = Field(
+        default=None, ge=0.0, description="false alerts per hour of recording the offline choice kept within")
+
+
+class Hysteresis(Settings):
+    clear_probability_factor: Number = Field(
+        ge=0.0, le=1.0, description="an alert clears below the first level's probability times this")
+    clear_after_s: Number = Field(ge=0.0, description="seconds below it before an alert clears")
+    raise_after_s: Number = Field(ge=0.0, description="seconds a pair meets the first level before it is raised")
+
+
+class Ground(Settings):
+    max_speed_ms: Number = Field(ge=0.0, description="manned traffic slower than this may be on the ground, m/s")
+    max_height_m: Number = Field(description="manned traffic lower than this above the reference may be, m")
+    rotorcraft_max_speed_ms: Number = Field(
+        ge=0.0, description="rotorcraft and balloons must also be slower than this to be on the ground, m/s")
+
+
+class Identity(Settings):
+    same_aircraft: tuple[tuple[AircraftId, AircraftId], ...] = Field(
+        description="explicit pairs [kept id, id folded into it] of one aircraft")
+    auto_fuse: Flag = Field(description="fuse two tracks from different sources that stay together")
+    fuse_horizontal_m: Number = Field(ge=0.0, description="horizontal distance within which tracks fuse, m")
+    fuse_vertical_m: Number = Field(ge=0.0, description="vertical distance within which tracks fuse, m")
+    fuse_speed_ms: Number = Field(ge=0.0, description="speed difference within which tracks fuse, m/s")
+    fuse_after_s: Number = Field(ge=0.0, description="seconds together before two tracks fuse")
+    default_accuracy_m: dict[Source, Annotated[Number, Field(gt=0.0)]] = Field(
+        description="95 % horizontal error of a report that declares none, by source, m")
+
+    @model_validator(mode="after")
+    def _pairs_fold_once(self) -> Self:
+        for i, (kept, folded) in enumerate(self.same_aircraft):
+            if kept == folded:
+                raise _Rule(("same_aircraft", i), f"must be two different aircraft ids, got [{kept}, {folded}]")
+        folded = [b for _, b in self.same_aircraft]
+        if len(set(folded)) != len(folded) or set(folded) & {a for a, _ in self.same_aircraft}:
+            raise _Rule(("same_aircraft",), "must fold an id into one other id only, "
+                                            "and a kept id cannot be folded")
+        if set(self.default_accuracy_m) != set(SOURCES):
+            raise _Rule(("default_accuracy_m",), f"must give metres for each of {', '.join(SOURCES)}, "
+                                              f"got {', '.join(self.default_accuracy_m) or 'none'}")
+        return self
+
+
+class Tracking(Settings):
+    drop_after_s: Number = Field(gt=0.0, description="seconds without a report after which a track is dropped")
+    gate_speed_ms: Number = Field(gt=0.0, description="reports implying a faster move are rejected, m/s")
+    max_report_age_s: Number = Field(ge=0.0, description="ADS-B reports heard longer ago are rejected as stale, s")
+    min_height_m: Number = Field(le=0.0, description="reports lower than this above the reference are rejected, m")
+    max_aircraft: Whole = Field(ge=2, description="aircraft tracked at once; new, unconfirmed or grounded "
+                                                  "tracks give way beyond it")
+    measurement_noise_horizontal_m: Number = Field(gt=0.0, description="Kalman horizontal measurement noise, "
+                                                                       "1 sigma, m")
+    measurement_noise_vertical_m: Number = Field(gt=0.0, description="Kalman vertical measurement noise, "
+                                                                     "1 sigma, m")
+    process_noise_horizontal_ms2: Number = Field(gt=0.0, description="Kalman horizontal process noise, "
+                                                                     "1 sigma, m/s²")
+    process_noise_vertical_ms2: Number = Field(gt=0.0, description="Kalman vertical process noise, 1 sigma, m/s²")
+
+    @model_validator(mode="after")
+    def _reports_younger_than_tracks(self) -> Self:
+        if not self.max_report_age_s < self.drop_after_s:
+            # A report older than a track may be silent would start a track only to drop it at once.
+            raise _Rule(("max_report_age_s",), f"must be below 'tracking.drop_after_s' ({self.drop_after_s:g}), "
+                                            f"got {self.max_report_age_s:g}")
+        return self
+
+
+class Wind(Settings):
+    from_deg: Number = Field(ge=0.0, le=360.0, description="direction the fixed wind blows from, degrees true")
+    speed_ms: Number = Field(ge=0.0, description="speed of the fixed wind, m/s")
+
+
+class CollisionOutput(Settings):
+    enabled: Flag = Field(description="also send alerts as MAVLink COLLISION messages")
+    connect: Text | None = Field(description="connection string to send them on; null: the input link of run")
+
+
+class Metrics(Settings):
+    port: Port | None = Field(description="TCP port of the Prometheus metrics endpoint; null: none")
+    bind: Text = Field(description="address the metrics endpoint listens on")
+
+
+class RateCapsConfig(Settings):
+    per_link_per_s: Number = Field(ge=1.0, description="messages a second one input link may bring")
+    per_sender_per_s: Number = Field(ge=1.0, description="messages a second one MAVLink system id may bring")
+    new_ids_per_sender_per_s: Number = Field(gt=0.0, description="aircraft ids a sender may introduce a second, "
+                                                                 "after its burst")
+    new_ids_burst: Number = Field(ge=1.0, description="aircraft ids a sender may introduce at once")
+
+
+class Web(Settings):
+    port: Port | None = Field(description="TCP port of the live traffic page; null: none")
+    bind: Text = Field(description="address the live page listens on")
+
+
+class Link(Settings):
     """What one input link (by its connection string) may carry, and how it is signed."""
 
-    sources: frozenset[str]
-    signing_key: bytes | None = field(default=None, repr=False)  # the secret, read from the key file
-    require_signed: bool = False
-    # How far ahead of this machine's clock a signed packet's timestamp may be (signing.MAX_FUTURE_S).
-    max_future_s: float = 60.0
+    sources: frozenset[Source] = Field(default=frozenset(SOURCES), min_length=1,
+                                       description="the kinds of report the link may bring")
+    signing_key: bytes | None = Field(default=None, repr=False,
+                                      description="MAVLink 2 signing key file (the secret is read from it)")
+    require_signed: Flag = Field(default=False, description="take only packets signed with the link's key")
+    # signing.MAX_FUTURE_S
+    max_future_s: Number = Field(default=60.0, ge=0.0,
+                                 description="how far ahead of this clock a signed packet's timestamp may be, s")
+
+    @field_validator("signing_key", mode="before")
+    @classmethod
+    def _read_key_file(cls, value: Any) -> Any:
+        return read_key(value) if isinstance(value, str) else value
+
+    @model_validator(mode="after")
+    def _signed_needs_key(self) -> Self:
+        if self.require_signed and self.signing_key is None:
+            raise _Rule(("require_signed",), "needs signing_key on the same link")
+        return self
 
 
-@dataclass(frozen=True)
-class Config:
-    reference: Reference
-    connect: tuple[str, ...]
-    alerts: str
-    predictor: str
-    checkpoint: str | None
-    samples: int
-    seed: int
-    cycle_s: float
-    lookahead_s: float
-    separation: Separation
-    separation_uas: Separation
-    alert_levels: tuple[AlertLevel, ...]
-    alert_levels_uas: tuple[AlertLevel, ...]  # for pairs judged on separation_uas; the same names in order
-    hysteresis: Hysteresis
-    ground: Ground
-    identity: Identity
-    tracking: Tracking
-    wind: Wind
-    log_level: str
-    collision_output: CollisionOutput
-    metrics: Metrics
-    web: Web
-    links: dict[str, Link]  # by connection string; a link not listed may carry every source
-    rate_caps: RateCapsConfig
+class Config(Settings):
+    reference: Reference = Field(description="the site: a runway threshold and its true heading")
+    connect: tuple[Text, ...] = Field(min_length=1, description="MAVLink input: one connection string or a list")
+    alerts: Text = Field(description='JSON-lines file the alerts are appended to, or "-" for stdout')
+    predictor: PredictorName = Field(description="trajectory predictor")
+    checkpoint: Text | None = Field(description="checkpoint file for gmr/gmrnet; null: the shipped model")
+    samples: Whole = Field(ge=1, description="samples per aircraft drawn from a stochastic predictor")
+    seed: Whole = Field(ge=0, description="seed of the predictor's sampling")
+    cycle_s: Number = Field(gt=0.0, le=60.0, description="seconds of message time between prediction cycles")
+    lookahead_s: Number = Field(gt=0.0, le=120.0, description="how far ahead conflicts are searched, s")
+    separation: Separation = Field(description="loss of separation for every pair with a manned aircraft")
+    separation_uas: Separation = Field(description="loss of separation when neither aircraft is manned")
+    alert_levels: tuple[AlertLevel, ...] = Field(min_length=1, description="alert levels for pairs judged on "
+                                                                          "separation, least severe first")
+    alert_levels_uas: tuple[AlertLevel, ...] = Field(min_length=1, description="the same levels for pairs "
+                                                                              "judged on separation_uas")
+    hysteresis: Hysteresis = Field(description="when an alert is raised and cleared")
+    ground: Ground = Field(description="who is on the ground")
+    identity: Identity = Field(description="one aircraft heard on two sources")
+    tracking: Tracking = Field(description="track keeping and the Kalman filter")
+    wind: Wind = Field(description="fixed wind used when the link carries no WIND message")
+    log_level: Literal[LOG_LEVELS] = Field(description="logging level")  # type: ignore[valid-type]
+    collision_output: CollisionOutput = Field(description="alerts as MAVLink COLLISION messages")
+    metrics: Metrics = Field(description="Prometheus text metrics over HTTP")
+    web: Web = Field(description="the live traffic page")
+    links: dict[Text, Link] = Field(description="by connection string: what a link may carry, how it is signed")
+    rate_caps: RateCapsConfig = Field(description="messages a second a link and a sender may bring")
 
+    @field_validator("connect", mode="before")
+    @classmethod
+    def _one_or_many(cls, value: Any) -> Any:
+        return (value,) if isinstance(value, str) else value
 
-LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _upper_case(cls, value: Any) -> Any:
+        return value.upper() if isinstance(value, str) else value
+
+    @model_validator(mode="after")
+    def _one_set_of_levels(self) -> Self:
+        names, names_uas = [lv.name for lv in self.alert_levels], [lv.name for lv in self.alert_levels_uas]
+        if names_uas != names:
+            # A level's index and name must mean the same for every pair (COLLISION threat levels, scoring).
+            raise _Rule(("alert_levels_uas",), f"must name the same levels in the same order as 'alert_levels' "
+                                            f"({', '.join(names)}), got {', '.join(names_uas)}")
+        return self
 
 
 def default_mapping() -> dict[str, Any]:
@@ -189,12 +289,20 @@ def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] 
         if user is not None:
             if not isinstance(user, dict):
                 raise ConfigError(f"config file {path} must hold a mapping of keys")
-            _merge(merged, user, "")
+            _merge(merged, user)
     for item in overrides:
         _set_dotted(merged, *parse_assignment(item))
     for key, value in (strings or {}).items():
         _set_dotted(merged, key, value)
     return from_mapping(merged)
+
+
+def from_mapping(mapping: dict[str, Any]) -> Config:
+    """The validated configuration of a whole mapping (every key given), or ConfigError."""
+    try:
+        return Config.model_validate(mapping)
+    except ValidationError as exc:
+        raise ConfigError(_first_error(exc)) from None
 
 
 def parse_assignment(item: str) -> tuple[str, Any]:
@@ -209,252 +317,67 @@ def parse_assignment(item: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
-def _merge(base: dict, update: dict, prefix: str) -> None:
+def _merge(base: dict, update: dict) -> None:
+    """Lay `update` over `base` key by key; the schema refuses what does not belong."""
     for key, value in update.items():
-        dotted = f"{prefix}{key}"
-        if key not in base:
-            raise ConfigError(f"unknown config key {dotted!r}")
-        if isinstance(base[key], dict):
-            if not isinstance(value, dict):
-                raise ConfigError(f"config key {dotted!r} must be a mapping")
-            if base[key]:
-                _merge(base[key], value, dotted + ".")
-            else:  # an empty default is a free-form mapping (e.g. `links`), checked in from_mapping
-                base[key] = copy.deepcopy(value)
-        else:
+        if isinstance(base.get(key), dict) and base[key] and isinstance(value, dict):
+            _merge(base[key], value)
+        else:  # a value, or a free-form mapping whose default is empty (e.g. `links`), replaced whole
             base[key] = copy.deepcopy(value)
 
 
 def _set_dotted(base: dict, dotted: str, value: Any) -> None:
-    parts = dotted.split(".")
+    *sections, leaf = dotted.split(".")
     node = base
-    for i, part in enumerate(parts):
-        if not isinstance(node, dict) or part not in node:
-            raise ConfigError(f"unknown config key {dotted!r}")
-        if i == len(parts) - 1:
-            if isinstance(node[part], dict):
-                raise ConfigError(f"config key {dotted!r} is a section; set one of its keys")
-            node[part] = value
+    for depth, part in enumerate(sections):
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"config key {'.'.join(sections[:depth + 1])!r} has no keys: cannot set {dotted!r}")
+    if isinstance(node.get(leaf), dict):
+        raise ConfigError(f"config key {dotted!r} is a section; set one of its keys")
+    node[leaf] = value
+
+
+# Pydantic's bound errors, as the comparison they ask for.
+_BOUNDS = {"greater_than": ("gt", ">"), "greater_than_equal": ("ge", ">="), "less_than": ("lt", "<"),
+           "less_than_equal": ("le", "<=")}
+
+
+def _first_error(exc: ValidationError) -> str:
+    """One line naming the dotted key of the first failure and what it must be."""
+    error = exc.errors()[0]
+    loc, kind, ctx = error["loc"], error["type"], error.get("ctx", {})
+    rule = ctx.get("error")
+    if isinstance(rule, _Rule):
+        loc = (*loc, *rule.key)
+    key = _dotted(loc)
+    got = error.get("input")
+    if kind == "extra_forbidden":
+        return f"unknown config key {key!r}"
+    if kind == "missing":
+        return f"config key {key!r} is required"
+    if kind in _BOUNDS:
+        name, symbol = _BOUNDS[kind]
+        return f"config key {key!r} must be {symbol} {ctx[name]:g}, got {got!r}"
+    if kind == "value_error":
+        text = str(rule)
+        return f"config key {key!r} {text}" if text.startswith(("must ", "needs ")) else f"config key {key!r}: {text}"
+    message = error["msg"]
+    if message.startswith("Input should be "):
+        return f"config key {key!r} must be {message.removeprefix('Input should be ')}, got {got!r}"
+    return f"config key {key!r}: {message[:1].lower()}{message[1:]}, got {got!r}"
+
+
+def _dotted(loc: tuple) -> str:
+    """('links', 'udpin:host:1', 'sources', 0) → "links['udpin:host:1'].sources[0]"."""
+    key = ""
+    for part in loc:
+        if part == "[key]":  # the failure is in a mapping's key, named by the part before
+            continue
+        if isinstance(part, int):
+            key += f"[{part}]"
+        elif part.isidentifier():
+            key += f".{part}" if key else part
         else:
-            node = node[part]
-
-
-def _number(value: Any, key: str, low: float | None = None, high: float | None = None,
-            low_open: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"config key {key!r} must be a finite number, got {value!r}")
-    value = float(value)
-    if low is not None and (value <= low if low_open else value < low):
-        raise ConfigError(f"config key {key!r} must be {'>' if low_open else '>='} {low:g}, got {value:g}")
-    if high is not None and value > high:
-        raise ConfigError(f"config key {key!r} must be <= {high:g}, got {value:g}")
-    return value
-
-
-def _integer(value: Any, key: str, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ConfigError(f"config key {key!r} must be an integer >= {low}, got {value!r}")
-    return value
-
-
-def _boolean(value: Any, key: str) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(f"config key {key!r} must be true or false, got {value!r}")
-    return value
-
-
-def _string(value: Any, key: str) -> str:
-    if not isinstance(value, str) or not value:
-        raise ConfigError(f"config key {key!r} must be a non-empty string, got {value!r}")
-    return value
-
-
-def _separation(value: Any, key: str) -> Separation:
-    return Separation(_number(value["horizontal_m"], f"{key}.horizontal_m", 0.0, low_open=True),
-                      _number(value["vertical_m"], f"{key}.vertical_m", 0.0, low_open=True))
-
-
-def _connections(value: Any) -> tuple[str, ...]:
-    """One connection string or a non-empty list of them."""
-    if isinstance(value, str):
-        return (_string(value, "connect"),)
-    if not isinstance(value, (list, tuple)) or not value:
-        raise ConfigError(f"config key 'connect' must be a connection string or a non-empty list of them, "
-                          f"got {value!r}")
-    return tuple(_string(v, f"connect[{i}]") for i, v in enumerate(value))
-
-
-def _links(value: Any) -> dict[str, Link]:
-    if not isinstance(value, dict):
-        raise ConfigError(f"config key 'links' must map connection strings to their settings, got {value!r}")
-    links = {}
-    for url, settings in value.items():
-        key = f"links[{url!r}]"
-        if not isinstance(settings, dict) or set(settings) - {"sources", "signing_key", "require_signed",
-                                                              "max_future_s"}:
-            raise ConfigError(f"config key {key} must be a mapping of sources, signing_key, require_signed, "
-                              f"max_future_s, got {settings!r}")
-        sources = settings.get("sources", list(SOURCES))
-        if not isinstance(sources, list) or not sources or set(sources) - set(SOURCES):
-            raise ConfigError(f"config key {key}.sources must be a non-empty list of {', '.join(SOURCES)}, "
-                              f"got {sources!r}")
-        require = _boolean(settings.get("require_signed", False), f"{key}.require_signed")
-        key_file = settings.get("signing_key")
-        if key_file is None and require:
-            raise ConfigError(f"config key {key}.require_signed needs {key}.signing_key")
-        try:
-            secret = None if key_file is None else read_key(_string(key_file, f"{key}.signing_key"))
-        except ValueError as exc:
-            raise ConfigError(f"config key {key}.signing_key: {exc}") from None
-        max_future_s = _number(settings.get("max_future_s", Link.max_future_s), f"{key}.max_future_s", 0.0)
-        links[_string(url, key)] = Link(frozenset(sources), secret, require, max_future_s)
-    return links
-
-
-def _identity(m: dict[str, Any]) -> Identity:
-    pairs = m["same_aircraft"]
-    if not isinstance(pairs, list):
-        raise ConfigError(f"config key 'identity.same_aircraft' must be a list of id pairs, got {pairs!r}")
-    same = []
-    for i, pair in enumerate(pairs):
-        if not isinstance(pair, list) or len(pair) != 2 or pair[0] == pair[1]:
-            raise ConfigError(f"config key 'identity.same_aircraft[{i}]' must be two different aircraft ids, "
-                              f"e.g. [sys1, AE2F02], got {pair!r}")
-        same.append(tuple(_aircraft_id(a, f"identity.same_aircraft[{i}]") for a in pair))
-    folded = [b for _, b in same]
-    if len(set(folded)) != len(folded) or set(folded) & {a for a, _ in same}:
-        raise ConfigError("config key 'identity.same_aircraft': an id may be folded into one other id only, "
-                          "and a kept id cannot itself be folded")
-    accuracy = m["default_accuracy_m"]
-    if not isinstance(accuracy, dict) or set(accuracy) != set(SOURCES):
-        raise ConfigError(f"config key 'identity.default_accuracy_m' must give metres for each of "
-                          f"{', '.join(SOURCES)}, got {accuracy!r}")
-    return Identity(
-        tuple(same),
-        _boolean(m["auto_fuse"], "identity.auto_fuse"),
-        _number(m["fuse_horizontal_m"], "identity.fuse_horizontal_m", 0.0),
-        _number(m["fuse_vertical_m"], "identity.fuse_vertical_m", 0.0),
-        _number(m["fuse_speed_ms"], "identity.fuse_speed_ms", 0.0),
-        _number(m["fuse_after_s"], "identity.fuse_after_s", 0.0),
-        {source: _number(accuracy[source], f"identity.default_accuracy_m.{source}", 0.0, low_open=True)
-         for source in SOURCES},
-    )
-
-
-def _aircraft_id(value: Any, key: str) -> str:
-    """ICAO addresses are written as 6 upper-case hex digits; YAML may read one as a number."""
-    if isinstance(value, int) and not isinstance(value, bool):
-        value = str(value)
-    value = _string(value, key)
-    return value.upper() if len(value) == 6 and all(c in "0123456789abcdefABCDEF" for c in value) else value
-
-
-def _alert_levels(value: Any, key: str) -> tuple[AlertLevel, ...]:
-    if not isinstance(value, list) or not value:
-        raise ConfigError(f"config key {key!r} must be a non-empty list")
-    levels = []
-    for i, lv in enumerate(value):
-        item = f"{key}[{i}]"
-        required = {"name", "min_probability", "max_time_to_los_s"}
-        if not isinstance(lv, dict) or not required <= set(lv) <= required | {"false_alerts_per_h"}:
-            raise ConfigError(f"config key {item!r} must have name, min_probability, max_time_to_los_s and "
-                              f"optionally false_alerts_per_h")
-        budget = lv.get("false_alerts_per_h")
-        levels.append(AlertLevel(
-            _string(lv["name"], f"{item}.name"),
-            _number(lv["min_probability"], f"{item}.min_probability", 0.0, 1.0, low_open=True),
-            _number(lv["max_time_to_los_s"], f"{item}.max_time_to_los_s", 0.0),
-            None if budget is None else _number(budget, f"{item}.false_alerts_per_h", 0.0),
-        ))
-    return tuple(levels)
-
-
-def from_mapping(m: dict[str, Any]) -> Config:
-    ref = m["reference"]
-    predictor = _string(m["predictor"], "predictor")
-    if predictor not in daemon_names():
-        raise ConfigError(f"config key 'predictor' must be one of {', '.join(daemon_names())}, got {predictor!r}")
-    checkpoint = m["checkpoint"]
-    if checkpoint is not None:
-        checkpoint = _string(checkpoint, "checkpoint")
-    log_level = _string(m["log_level"], "log_level").upper()
-    if log_level not in LOG_LEVELS:
-        raise ConfigError(f"config key 'log_level' must be one of {', '.join(LOG_LEVELS)}, got {m['log_level']!r}")
-    levels = _alert_levels(m["alert_levels"], "alert_levels")
-    levels_uas = _alert_levels(m["alert_levels_uas"], "alert_levels_uas")
-    names, names_uas = [lv.name for lv in levels], [lv.name for lv in levels_uas]
-    if names_uas != names:
-        # A level's index and name must mean the same for every pair (COLLISION threat levels, scoring).
-        raise ConfigError(f"config key 'alert_levels_uas' must name the same levels in the same order as "
-                          f"'alert_levels' ({', '.join(names)}), got {', '.join(names_uas)}")
-    lookahead = _number(m["lookahead_s"], "lookahead_s", 0.0, 120.0, low_open=True)
-    h, g, t, w = m["hysteresis"], m["ground"], m["tracking"], m["wind"]
-    if (isinstance(t["max_report_age_s"], (int, float)) and isinstance(t["drop_after_s"], (int, float))
-            and not t["max_report_age_s"] < t["drop_after_s"]):
-        # A report older than a track may be silent would start a track only to drop it at once.
-        raise ConfigError(f"config key 'tracking.max_report_age_s' ({t['max_report_age_s']}) must be below "
-                          f"'tracking.drop_after_s' ({t['drop_after_s']})")
-    c, mx, web = m["collision_output"], m["metrics"], m["web"]
-    for key, section in (("metrics.port", mx), ("web.port", web)):
-        port = section["port"]
-        if port is not None and (isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535):
-            raise ConfigError(f"config key {key!r} must be null or a TCP port 1-65535, got {port!r}")
-    return Config(
-        reference=Reference(
-            _number(ref["lat"], "reference.lat", -90.0, 90.0),
-            _number(ref["lon"], "reference.lon", -180.0, 180.0),
-            _number(ref["elevation_m"], "reference.elevation_m", -500.0, 9000.0),
-            _number(ref["runway_heading_deg"], "reference.runway_heading_deg", 0.0, 360.0),
-            _number(ref["geoid_height_m"], "reference.geoid_height_m", -120.0, 100.0),
-            _number(ref["area_radius_km"], "reference.area_radius_km", 0.0, 2000.0, low_open=True),
-        ),
-        connect=_connections(m["connect"]),
-        alerts=_string(m["alerts"], "alerts"),
-        predictor=predictor,
-        checkpoint=checkpoint,
-        samples=_integer(m["samples"], "samples", 1),
-        seed=_integer(m["seed"], "seed", 0),
-        cycle_s=_number(m["cycle_s"], "cycle_s", 0.0, 60.0, low_open=True),
-        lookahead_s=lookahead,
-        separation=_separation(m["separation"], "separation"),
-        separation_uas=_separation(m["separation_uas"], "separation_uas"),
-        alert_levels=levels,
-        alert_levels_uas=levels_uas,
-        hysteresis=Hysteresis(
-            _number(h["clear_probability_factor"], "hysteresis.clear_probability_factor", 0.0, 1.0),
-            _number(h["clear_after_s"], "hysteresis.clear_after_s", 0.0),
-            _number(h["raise_after_s"], "hysteresis.raise_after_s", 0.0),
-        ),
-        ground=Ground(
-            _number(g["max_speed_ms"], "ground.max_speed_ms", 0.0),
-            _number(g["max_height_m"], "ground.max_height_m"),
-            _number(g["rotorcraft_max_speed_ms"], "ground.rotorcraft_max_speed_ms", 0.0),
-        ),
-        identity=_identity(m["identity"]),
-        tracking=Tracking(
-            _number(t["drop_after_s"], "tracking.drop_after_s", 0.0, low_open=True),
-            _number(t["gate_speed_ms"], "tracking.gate_speed_ms", 0.0, low_open=True),
-            _number(t["max_report_age_s"], "tracking.max_report_age_s", 0.0),
-            _number(t["min_height_m"], "tracking.min_height_m", high=0.0),
-            _integer(t["max_aircraft"], "tracking.max_aircraft", 2),
-            _number(t["measurement_noise_horizontal_m"], "tracking.measurement_noise_horizontal_m", 0.0, low_open=True),
-            _number(t["measurement_noise_vertical_m"], "tracking.measurement_noise_vertical_m", 0.0, low_open=True),
-            _number(t["process_noise_horizontal_ms2"], "tracking.process_noise_horizontal_ms2", 0.0, low_open=True),
-            _number(t["process_noise_vertical_ms2"], "tracking.process_noise_vertical_ms2", 0.0, low_open=True),
-        ),
-        wind=Wind(_number(w["from_deg"], "wind.from_deg", 0.0, 360.0), _number(w["speed_ms"], "wind.speed_ms", 0.0)),
-        log_level=log_level,
-        collision_output=CollisionOutput(
-            _boolean(c["enabled"], "collision_output.enabled"),
-            None if c["connect"] is None else _string(c["connect"], "collision_output.connect"),
-        ),
-        metrics=Metrics(mx["port"], _string(mx["bind"], "metrics.bind")),
-        web=Web(web["port"], _string(web["bind"], "web.bind")),
-        links=_links(m["links"]),
-        rate_caps=RateCapsConfig(
-            _number(m["rate_caps"]["per_link_per_s"], "rate_caps.per_link_per_s", 1.0),
-            _number(m["rate_caps"]["per_sender_per_s"], "rate_caps.per_sender_per_s", 1.0),
-            _number(m["rate_caps"]["new_ids_per_sender_per_s"], "rate_caps.new_ids_per_sender_per_s", 0.0,
-                    low_open=True),
-            _number(m["rate_caps"]["new_ids_burst"], "rate_caps.new_ids_burst", 1.0)),
-    )
+            key += f"[{part!r}]"
+    return key

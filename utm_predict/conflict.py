@@ -91,7 +91,8 @@ class ConflictDetector:
             raise ValueError("lookahead_s must be at least 1 s")
         # Rule 4 itself, with marker minima, says which minima a pair is judged on, even where
         # the two volumes are configured alike.
-        self._uas_marker = AirspaceRules(Separation(0.0, 0.0), Separation(1.0, 1.0), rules.ground)
+        self._uas_marker = AirspaceRules(Separation(horizontal_m=1.0, vertical_m=1.0),
+                                         Separation(horizontal_m=2.0, vertical_m=2.0), rules.ground)
         # Measurements of the last detect(): pairs past the broad phase, seconds in each phase.
         self.last_candidate_pairs = 0
         self.last_broad_s = self.last_narrow_s = 0.0
@@ -128,7 +129,7 @@ class ConflictDetector:
             i, j = first[start:start + pairs_per_chunk], second[start:start + pairs_per_chunk]
             h_sep, v_sep = self.rules.minima(state, i, j)
             losing, first_loss, min_h, min_v, current = self._narrow(now, chunked, boxes, i, j, h_sep, v_sep)
-            uas = (self._uas_marker.minima(state, i[losing], j[losing])[0] == 1.0).tolist()
+            uas = (self._uas_marker.minima(state, i[losing], j[losing])[0] == 2.0).tolist()
             for n, k in enumerate(losing):
                 conflicts.append(Conflict(tuple(sorted((ids[i[k]], ids[j[k]]))), first_loss[n], s * s,
                                           float(min_h[n]), float(min_v[n]), bool(current[n]), uas[n]))
