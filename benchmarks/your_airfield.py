@@ -42,7 +42,7 @@ from utm_predict.offline.relocate import relocate_tlog
 from utm_predict.offline.trajair import SUBSETS, load_windows, windows_from_rows
 from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict import registry
-from utm_predict.predict.domain import ModelCard, ModelDomain
+from utm_predict.predict.domain import ModelCard
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -173,7 +173,8 @@ def frames(data: Path, work: Path, subsets: list[str]) -> tuple[str, dict]:
 def traffic(data: Path, work: Path, hours: list[float], epochs: int) -> tuple[str, dict]:
     tlogs = convert_splits(data, work, "train", list(SUBSETS))
     cfg = config.load()
-    rows = recorded.read_traffic(tlogs, cfg, training.MODEL_CLASSES).rows
+    recorded_traffic = recorded.read_traffic(tlogs, cfg, training.MODEL_CLASSES)
+    rows = recorded_traffic.rows
     # Seconds with traffic, group by group in recording order: the first H hours are the first groups.
     group_seconds = np.unique(rows[:, :2], axis=0)  # (group, frame) with some traffic
     groups, seconds = np.unique(group_seconds[:, 0], return_counts=True)
@@ -188,8 +189,7 @@ def traffic(data: Path, work: Path, hours: list[float], epochs: int) -> tuple[st
             out = work / "traffic" / f"{name}_{h:g}h{'_init' if init else ''}.pt"
             out.parent.mkdir(parents=True, exist_ok=True)
             if not out.exists():
-                card = ModelCard(geo.Site.from_reference(cfg.reference), ModelDomain.covering(
-                    np.concatenate([windows.past, windows.future], axis=1), training.MODEL_CLASSES))
+                card = training.recorded_card(cfg, windows, recorded_traffic)
                 trainer = registry.trainer_of(name)
                 options = shipped_options(name, epochs=epochs) if name == "gmrnet" else shipped_options(name)
                 trainer(windows, {"source": "tlogs", "hours": h, "stride": training.DEFAULT_STRIDE}, card, str(out),

@@ -157,3 +157,25 @@ def test_init_from_gmrnet_names_the_shipped_model_from_any_folder(tmp_path, monk
     shipped = Path(init_from("gmrnet"))
     assert shipped.is_absolute() and shipped == shipped_checkpoint(NETWORK_FILE) and shipped.is_file()
     assert init_from("./gmrnet") == "./gmrnet"  # a file of that name is still reachable
+
+
+def test_a_model_card_names_the_classes_its_training_traffic_held(tmp_path) -> None:
+    """A light aircraft and a UAV recorded together: the UAV is not trained on, and the card names
+    the light class alone, not every class a model may learn."""
+    from utm_predict.core import AircraftClass
+    from utm_predict.mavlink import encode_global_position_int
+    from utm_predict.offline import training
+    from utm_predict.predict import checkpoint as ckpt
+
+    tlog = tmp_path / "light_and_uav.tlog"
+    with TlogWriter(tlog) as writer:
+        for second in range(300):
+            writer.write(encode_adsb_vehicle(0xA00001, 40.78, -79.96 + 6e-4 * second, 700.0, heading_deg=90.0,
+                                             speed_ms=50.0, climb_ms=0.0, emitter_type=ADSB_EMITTER_TYPE_LIGHT),
+                         T0 + second)
+            writer.write(encode_global_position_int(1, 40.77, -79.95 + 1e-4 * second, 450.0, (8.5, 0.0, 0.0),
+                                                    relative_alt_m=70.0, time_boot_s=second), T0 + second)
+    assert AircraftClass.LIGHT in training.MODEL_CLASSES and len(training.MODEL_CLASSES) > 1
+    assert cli.main(["train", "--predictor", "gmr", "--tlogs", str(tlog), "--option", "components=2",
+                     "--out", str(tmp_path / "gmr.pt")]) == 0
+    assert ckpt.load(tmp_path / "gmr.pt").card.domain.classes == {AircraftClass.LIGHT}

@@ -14,7 +14,7 @@ from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict.base import FUTURE_STEPS, PastBatch
 from utm_predict.predict.gmrnet import GMRNetPredictor, GMRNetSettings, TrajAirNetPredictor, load_gmrnet
 from utm_predict.predict.guide import GuideConfig, GuideNet, integrate_accelerations
-from utm_predict.offline.guide_training import WindowTensors, scene_batches, split_by_scene
+from utm_predict.offline.guide_training import GMRNetTrainingOptions, WindowTensors, scene_batches, split_by_scene
 from utm_predict.predict.registry import load_predictor
 
 FIXTURE = Path(__file__).parent / "fixtures" / "gmrnet_windows.npz"
@@ -195,3 +195,8 @@ def test_shipped_model_is_close_to_the_truth_on_real_windows(windows):
         p = load_predictor(name)
         assert p.predict(PastBatch(windows.past[:3], windows.wind[:3], windows.scene[:3]), 2,
                          np.random.default_rng(0)).shape == (3, 2, FUTURE_STEPS, 3)
+
+
+def test_the_fit_defaults_and_the_train_option_defaults_are_the_shipped_models():
+    shipped = load_predictor("gmrnet")
+    assert shipped.settings == GMRNetSettings() == GMRNetTrainingOptions().mixture_settings()

@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from utm_predict.offline.trajair import Windows
 from utm_predict.predict.domain import TRAJAIR_KBTP_CARD, ModelCard
+from utm_predict.predict.gmrnet import GMRNetSettings
 from utm_predict.predict.guide import GuideConfig, GuideNet
 
 log = logging.getLogger(__name__)
@@ -212,7 +213,8 @@ def train_guide(config: GuideConfig, settings: GuideTrainingSettings, train: Win
 @dataclass(frozen=True)
 class GMRNetTrainingOptions:
     """Every `utm-predict train --predictor gmrnet --option KEY=VALUE` setting; the defaults train
-    the shipped model (benchmarks/results/selection.md says which were chosen on validation)."""
+    the shipped model (benchmarks/results/selection.md says which were chosen on validation). The
+    mixture's defaults are those of `GMRNetSettings`, which the predictor is fitted with."""
 
     epochs: int = 60  # guide network (TrajAir10), at most
     trajair1_epochs: int = 20  # the 120-point TrajAir1 network; 0 skips it
@@ -224,11 +226,11 @@ class GMRNetTrainingOptions:
     batch_windows: int = 256
     held_out: float = 0.1  # share of train scenes kept for early stopping and model choice
     max_minutes: float = 25.0  # wall budget of each network
-    components: int = 150
-    basis: int = 12
-    reg_covar: float = 1e-4
-    guide_source: str = "posterior_sample"
-    guide_draws: int = 1
+    components: int = GMRNetSettings.components
+    basis: int | None = GMRNetSettings.basis
+    reg_covar: float = GMRNetSettings.reg_covar
+    guide_source: str = GMRNetSettings.guide_source
+    guide_draws: int = GMRNetSettings.guide_draws
 
     def guide_config(self, output_steps: int) -> GuideConfig:
         return GuideConfig(output_steps=output_steps, tcn_channels=(self.channels, self.channels, 12),
@@ -238,9 +240,7 @@ class GMRNetTrainingOptions:
         return GuideTrainingSettings(max_epochs=epochs, batch_windows=self.batch_windows,
                                      kl_weight=self.kl_weight, max_minutes=self.max_minutes)
 
-    def mixture_settings(self):
-        from utm_predict.predict.gmrnet import GMRNetSettings
-
+    def mixture_settings(self) -> GMRNetSettings:
         return GMRNetSettings(components=self.components, reg_covar=self.reg_covar, basis=self.basis,
                               guide_source=self.guide_source, guide_draws=self.guide_draws)
 

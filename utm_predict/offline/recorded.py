@@ -65,10 +65,15 @@ class RecordedTraffic:
     aircraft: int
     messages: int
     rejects: dict[str, int]
+    classes: dict[int, frozenset[AircraftClass]]  # by aircraft number (rows' column 2): what it was tracked as
 
     @property
     def hours(self) -> float:
         return self.seconds / 3600.0
+
+    def classes_of(self, aircraft: np.ndarray) -> frozenset[AircraftClass]:
+        """The classes the given aircraft numbers (e.g. `Windows.aircraft`) were tracked as in their rows."""
+        return frozenset().union(*(self.classes[int(a)] for a in np.unique(aircraft)))
 
 
 class _RowBuilder:
@@ -81,6 +86,7 @@ class _RowBuilder:
         self.frame_map = geo.FrameMap.between(self.ingest.site.local_frame(), self.ingest.site.runway_frame())
         self.classes = classes
         self.codes: dict[str, int] = {}
+        self.classes_seen: dict[int, set[AircraftClass]] = {}
         self.parts: list[np.ndarray] = []
         self.group = 0
         self.group_day: int | None = None
@@ -122,11 +128,14 @@ class _RowBuilder:
             self.group_day = day
             self.airspace_empty = False
         ids = [a for a, k in zip(snapshot.ids, keep) if k]
+        codes = [self._code(a) for a in ids]
+        for code, aircraft_class in zip(codes, (c for c, k in zip(snapshot.classes, keep) if k)):
+            self.classes_seen.setdefault(code, set()).add(AircraftClass(aircraft_class))
         xyz = self.frame_map.to_model(snapshot.positions[keep, -1])
         part = np.empty((len(ids), 8))
         part[:, 0] = self.group
         part[:, 1] = second - day * SECONDS_PER_DAY
-        part[:, 2] = [self._code(a) for a in ids]
+        part[:, 2] = codes
         part[:, 3:6] = xyz
         part[:, 6:8] = self.frame_map.velocity_to_model(self.ingest.wind_ms)
         self.parts.append(part)
@@ -163,7 +172,8 @@ def read_traffic(paths: Iterable[str | Path], cfg: Config, classes: Iterable[Air
     log.info("recordings: %d messages, %.1f h with traffic kept, %d aircraft, %d rows, %d rejected",
              builder.messages, builder.seconds / 3600, len(np.unique(rows[:, 2])), len(rows), builder.rejects.total)
     return RecordedTraffic(rows, builder.seconds, int(len(np.unique(rows[:, 2]))), builder.messages,
-                           dict(builder.rejects.counts))
+                           dict(builder.rejects.counts),
+                           {code: frozenset(seen) for code, seen in builder.classes_seen.items()})
 
 
 def load_tlog_windows(paths: Sequence[str | Path], cfg: Config, classes: Iterable[AircraftClass],

@@ -28,7 +28,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_STRIDE = 10  # the benchmark's window stride
 # A model learns the traffic the shipped ones were trained on: manned aircraft (UAVs, rotorcraft
-# and the like are predicted by cv, `predict.domain`).
+# and the like are predicted by cv, `predict.domain`). Recorded traffic of these classes is read; a
+# model's card names those of them its windows held.
 MODEL_CLASSES = TRAJAIR_KBTP.classes
 # Windows needed per mixture component: a component fitted to one or two windows has no spread of its
 # own (its covariance is reg_covar alone) and EM "converges" on such a mixture at once (issue 20). Five a
@@ -71,13 +72,20 @@ def train_on_tlogs(predictor: str, tlogs: list[str], cfg: Config, out: str, stri
                      f"the recordings hold {len(windows)} prediction windows ({traffic.hours:.1f} h of traffic, "
                      f"{traffic.aircraft} aircraft of the classes {', '.join(sorted(c.value for c in MODEL_CLASSES))})",
                      "record more traffic")
-    card = ModelCard(geo.Site.from_reference(cfg.reference),
-                     ModelDomain.covering(np.concatenate([windows.past, windows.future], axis=1), MODEL_CLASSES))
+    card = recorded_card(cfg, windows, traffic)
     data = {"source": "tlogs", "tlogs": [p.name for p in paths], "hours": round(traffic.hours, 2),
             "aircraft": traffic.aircraft, "messages": traffic.messages, "stride": stride}
     log.info("%d windows from %.1f h of recorded traffic; model domain %s", len(windows), traffic.hours,
              card.domain.describe())
     return trainer(windows, data, card, out, seed, dict(options or {}), init_from)
+
+
+def recorded_card(cfg: Config, windows: Windows, traffic: recorded.RecordedTraffic) -> ModelCard:
+    """The card of a model fitted on `windows` of recorded traffic: the site of `cfg`'s reference, the
+    cylinder the windows cover and the classes their aircraft were tracked as (not all that were read)."""
+    return ModelCard(geo.Site.from_reference(cfg.reference),
+                     ModelDomain.covering(np.concatenate([windows.past, windows.future], axis=1),
+                                          traffic.classes_of(windows.aircraft)))
 
 
 def min_windows(settings) -> int:

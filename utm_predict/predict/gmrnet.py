@@ -35,13 +35,16 @@ GUIDE_SOURCES = ("prior", "mean", "posterior", "posterior_sample")
 
 @dataclass(frozen=True)
 class GMRNetSettings:
-    components: int = 60
+    """The mixture's fit settings; the defaults are the shipped model's (`train --option` reads them too,
+    `offline.guide_training.GMRNetTrainingOptions`; benchmarks/results/selection.md says how they were chosen)."""
+
+    components: int = 150
     reg_covar: float = 1e-4  # km² (or km² per PCA coefficient) on each covariance diagonal
-    basis: int | None = 24  # PCA coefficients for the future; None fits all 360 values
+    basis: int | None = 12  # PCA coefficients for the future; None fits all 360 values
     # Which guide the mixture is fitted with: a prior draw as at test time, the
     # z = 0 decode, or the decode of the posterior's mean or of a posterior draw
     # given the true future.
-    guide_source: str = "prior"
+    guide_source: str = "posterior_sample"
     guide_draws: int = 1  # prior guides per training window (each one a mixture training vector)
     max_iter: int = 100
     tol: float = 1e-3
