@@ -1,6 +1,7 @@
 """The live page in a real browser: the daemon replays a recording with --web-port, headless Chromium
 shows its aircraft and alerts, the page keeps updating, counts the time to loss down and shows a loss
-of separation."""
+of separation; it fits far traffic and zooms, shows the latest picture at once to a page opened while
+the feed is paused, says "replay" or "live", and reconnects by itself after a refusal or a restart."""
 
 from __future__ import annotations
 
@@ -79,7 +80,7 @@ def test_the_page_shows_the_traffic_and_an_alert_and_keeps_updating(tmp_path, fr
             60, "an alert on the page")
         later_time = float(browser.execute_script("return document.getElementById('clock').dataset.time"))
         assert later_time > first_time  # it keeps updating
-        assert browser.execute_script("return document.getElementById('connection').textContent") == "live"
+        assert browser.execute_script("return document.getElementById('connection').textContent") == "replay"
         browser.save_screenshot(str(tmp_path / "live_page.png"))
         # What the page shows is what the daemon wrote.
         raised = [json.loads(line) for line in alerts.read_text().splitlines() if '"raised"' in line]
@@ -195,3 +196,189 @@ def test_plot_draws_an_encounter_at_its_first_alert(tmp_path, capsys) -> None:
     assert out.stat().st_size > 20_000
     assert cli.main(["plot", str(ENCOUNTER), "--pair", "AC4208,NOSUCH", "--out", str(out)]) == 2
     assert "never tracked at the same time" in capsys.readouterr().err
+
+
+PAUSED_AT_S = 13.0  # the paused replay's last cycle, seconds after the scene's start
+PAIR = ["rid:FLEET|7", "rid:SURVEY-2"]  # Remote ID ids are free text: one holds a "|"
+
+
+def _far_traffic_then_a_long_pause(path: Path) -> Path:
+    """Two Remote ID UAVs closing head-on 7 km east-north-east of the site (an alert from 1 s on) and a
+    UAV hovering 4 km south-west, for 14 s; then nothing for an hour but one last heartbeat."""
+    from uas_scenes import Scene
+
+    scene = Scene()
+    east, north = 6000.0, 4000.0
+    for t in range(14):
+        scene.remote_id(b"\x02\x00\x00\x00\x00\x01", PAIR[0].removeprefix("rid:"), t,
+                        [east - 300.0 + 10.0 * t, north, 40.0], [10.0, 0.0, 0.0])
+        scene.remote_id(b"\x02\x00\x00\x00\x00\x02", PAIR[1].removeprefix("rid:"), t + 0.3,
+                        [east + 300.0 - 10.0 * (t + 0.3), north, 40.0], [-10.0, 0.0, 0.0])
+        scene.uav(1, t + 0.5, [-3000.0, -2500.0, 40.0], [0.0, 0.0, 0.0])
+    scene.uav(1, 3600.0, [-3000.0, -2500.0, 40.0], [0.0, 0.0, 0.0])
+    return scene.write(path)
+
+
+def _message_time(port: int) -> float:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as response:
+        for line in response.read().decode().splitlines():
+            if line.startswith("utm_predict_message_time_seconds "):
+                return float(line.split()[1])
+    raise AssertionError("no message time in /metrics")
+
+
+@pytest.fixture(scope="module")
+def paused_replay(tmp_path_factory, free_port):
+    """The port of a `replay --realtime --web-port` whose feed has stopped after its last cycle."""
+    from uas_scenes import T0
+
+    tlog = _far_traffic_then_a_long_pause(tmp_path_factory.mktemp("paused") / "far_then_pause.tlog")
+    port = free_port(socket.SOCK_STREAM)
+    replay = subprocess.Popen(
+        [sys.executable, "-m", "utm_predict.cli", "replay", str(tlog), "--realtime", "--speed", "2",
+         "--web-port", str(port), "--alerts", os.devnull, "--set", "predictor=cv"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        _wait(lambda: _reachable(port) or replay.poll() is not None, 120, "the page to be served")
+        assert replay.poll() is None, replay.communicate()[1]
+        _wait(lambda: _message_time(port) >= T0 + PAUSED_AT_S + 0.5, 60, "the feed to pause")
+        yield port
+    finally:
+        replay.terminate()
+        replay.communicate(timeout=30)
+
+
+def _rows(browser) -> list[str]:
+    return browser.execute_script("return [...document.querySelectorAll('#aircraft-list tr')].map(r => r.dataset.id)")
+
+
+@browser_test
+def test_a_page_opened_while_the_feed_is_paused_shows_the_latest_picture_and_says_replay(paused_replay) -> None:
+    from uas_scenes import T0
+
+    browser = _browser()
+    try:
+        browser.get(f"http://127.0.0.1:{paused_replay}/")
+        # No cycle runs until the feed goes on, an hour later: what the page shows is the one kept.
+        assert sorted(_wait(lambda: _rows(browser), 30, "the aircraft on the page")) == [*PAIR, "sys1"]
+        assert float(browser.execute_script("return document.getElementById('clock').dataset.time")) == \
+            T0 + PAUSED_AT_S
+        assert browser.execute_script("return document.getElementById('connection').textContent") == "replay"
+    finally:
+        browser.quit()
+
+
+def _view(browser) -> dict:
+    return browser.execute_script("return window.utmView")
+
+
+def _inside(box_x: float, box_y: float, view: dict) -> bool:
+    return 0 <= box_x <= view["width"] and 0 <= box_y <= view["height"]
+
+
+@browser_test
+def test_the_view_fits_traffic_kilometres_away_zooms_and_fits_again(paused_replay) -> None:
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.actions.wheel_input import ScrollOrigin
+    from selenium.webdriver.common.by import By
+
+    browser = _browser()
+    try:
+        browser.get(f"http://127.0.0.1:{paused_replay}/")
+        fitted = _wait(lambda: (v := _view(browser)) and len(v["aircraft"]) == 3 and v, 30, "three aircraft drawn")
+        assert fitted["auto"]
+        for drawn in fitted["aircraft"]:  # 10 km apart east to west, all on the canvas with their labels
+            assert _inside(drawn["x"], drawn["y"], fitted), drawn
+            label = drawn["label"]
+            assert label["x"] >= 0 and label["x"] + label["width"] <= fitted["width"], drawn
+            assert 0 <= label["y"] <= fitted["height"], drawn
+        assert fitted["ringStepM"] in (1000, 2000, 5000)
+        # Each aircraft's dot where its position is at the view's scale, drawn relative to the others.
+        by_id = {drawn["id"]: drawn for drawn in fitted["aircraft"]}
+        across_m = (by_id[PAIR[0]]["x"] - by_id["sys1"]["x"]) * fitted["metresPerPixel"]
+        assert 8500 < across_m < 9500
+
+        browser.find_element(By.ID, "zoom-in").click()
+        zoomed = _view(browser)
+        assert not zoomed["auto"] and zoomed["metresPerPixel"] == pytest.approx(fitted["metresPerPixel"] / 1.5)
+        canvas = browser.find_element(By.ID, "view")
+        ActionChains(browser).scroll_from_origin(ScrollOrigin.from_element(canvas), 0, -200).perform()
+        wheeled = _wait(lambda: (v := _view(browser))["metresPerPixel"] < zoomed["metresPerPixel"] and v, 5,
+                        "the wheel to zoom in")
+        assert wheeled["ringStepM"] <= zoomed["ringStepM"]
+        for drawn in wheeled["aircraft"]:  # a label only beside a dot on the canvas, and inside it
+            if drawn["label"] is not None:
+                assert _inside(drawn["x"], drawn["y"], wheeled)
+                assert drawn["label"]["x"] + drawn["label"]["width"] <= wheeled["width"]
+
+        browser.find_element(By.ID, "fit").click()
+        refitted = _view(browser)
+        assert refitted["auto"] and refitted["metresPerPixel"] == pytest.approx(fitted["metresPerPixel"])
+        assert refitted["centre"] == pytest.approx(fitted["centre"])
+    finally:
+        browser.quit()
+
+
+@browser_test
+def test_a_pair_whose_id_holds_a_bar_is_joined_and_both_drawn_in_alert(paused_replay) -> None:
+    browser = _browser()
+    try:
+        browser.get(f"http://127.0.0.1:{paused_replay}/")
+        drawn = _wait(lambda: (v := _view(browser)) and len(v["aircraft"]) == 3 and v, 30, "three aircraft drawn")
+        assert [line["aircraft"] for line in drawn["alertLines"]] == [PAIR]
+        colours = {a["id"]: a["colour"] for a in drawn["aircraft"]}
+        assert colours[PAIR[0]] == colours[PAIR[1]] == "#ff4d4d" != colours["sys1"]
+        assert browser.execute_script(
+            "return [...document.querySelectorAll('#alerts li[data-pair]')].length") == 1
+    finally:
+        browser.quit()
+
+
+def _connection(browser) -> tuple[str, str]:
+    return tuple(browser.execute_script(
+        "const c = document.getElementById('connection'); return [c.textContent, c.className]"))
+
+
+def _clock(browser) -> float | None:
+    shown = browser.execute_script("return document.getElementById('clock').dataset.time")
+    return None if shown is None else float(shown)
+
+
+def _hold_an_event_stream(port: int) -> socket.socket:
+    """A client of /events that the daemon serves (and keeps a slot for) until it is closed."""
+    client = socket.create_connection(("127.0.0.1", port), timeout=10)
+    client.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
+    assert client.recv(64).startswith(b"HTTP/1.0 200")
+    return client
+
+
+@browser_test
+def test_the_page_retries_after_a_refusal_and_after_a_restart_and_says_live(free_port, live_daemon) -> None:
+    from utm_predict.web import MAX_CLIENTS
+
+    web_port = free_port(socket.SOCK_STREAM)
+    args = ("--connect", f"udpin:127.0.0.1:{free_port()}", "--web-port", str(web_port), "--alerts", os.devnull,
+            "--set", "predictor=cv")
+    browser = _browser()
+    daemon = live_daemon(*args)
+    held = []
+    try:
+        _wait(lambda: _reachable(web_port), 60, "the page to be served")
+        held = [_hold_an_event_stream(web_port) for _ in range(MAX_CLIENTS)]
+        browser.get(f"http://127.0.0.1:{web_port}/")
+        # Refused with 503, which a bare EventSource never retries: the page goes on trying, backing off.
+        _wait(lambda: _connection(browser) == ("reconnecting in 4 s…", "down"), 30, "the third refusal")
+        assert _clock(browser) is None
+        held.pop().close()  # the daemon lets the slot go at its next write to it
+        _wait(lambda: _connection(browser) == ("live", ""), 30, "the page to connect")
+        before_restart = _wait(lambda: _clock(browser), 10, "a picture on the page")
+
+        daemon.stop()
+        _wait(lambda: _connection(browser)[1] == "down", 30, "the page to see the daemon go")
+        live_daemon(*args)
+        _wait(lambda: _connection(browser) == ("live", "") and _clock(browser) > before_restart, 60,
+              "the page to reconnect to the restarted daemon")
+    finally:
+        for client in held:
+            client.close()
+        browser.quit()

@@ -380,12 +380,13 @@ def _listens_on_every_interface(url: str) -> bool:
     return kind in ("udpin", "udp", "tcpin") and rest.rsplit(":", 1)[0] in ("0.0.0.0", "::", "")
 
 
-def open_servers(daemon: Daemon, lock: threading.Lock) -> list[WebServer]:
-    """The live page (with /metrics beside it) and the metrics endpoint the config asks for."""
+def open_servers(daemon: Daemon, lock: threading.Lock, mode: str) -> list[WebServer]:
+    """The live page (with /metrics beside it) and the metrics endpoint the config asks for; the page
+    says `mode` ("live" or "replay")."""
     cfg, servers = daemon.cfg, []
     try:
         if cfg.web.port is not None:
-            servers.append(WebServer(daemon, lock, cfg.web.bind, cfg.web.port))
+            servers.append(WebServer(daemon, lock, cfg.web.bind, cfg.web.port, mode=mode))
         if cfg.metrics.port is not None and (cfg.metrics.port, cfg.metrics.bind) != (cfg.web.port, cfg.web.bind):
             servers.append(WebServer(daemon, lock, cfg.metrics.bind, cfg.metrics.port, page=False))
     except ValueError:
@@ -415,7 +416,7 @@ def run_replay(cfg: Config, tlog_path: str, realtime: bool = False, speed: float
         return 0
     source = open_source(tlog_path, daemon.rejects, caps=daemon.ingest.caps)
     lock = threading.Lock()  # the page and /metrics read between messages
-    servers = open_servers(daemon, lock)
+    servers = open_servers(daemon, lock, "replay")
     first_msg_time = first_wall = None
     try:
         add_collision_output(daemon, source)
@@ -461,7 +462,7 @@ def run_live(cfg: Config, record: str | Path | None = None) -> int:
     messages_at_status = 0
     try:
         add_collision_output(daemon, source)
-        servers = open_servers(daemon, lock)
+        servers = open_servers(daemon, lock, "live")
         for time, msg, link in source:
             if stop.event.is_set():
                 break

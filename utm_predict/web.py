@@ -112,10 +112,13 @@ def render_metrics(daemon, lock: threading.Lock | None = None) -> str:
 
 
 class LiveView:
-    """The latest cycle's picture for the page's clients; also an alert sink, for the alert lists."""
+    """The latest cycle's picture for the page's clients; also an alert sink, for the alert lists.
 
-    def __init__(self, daemon) -> None:
-        self.daemon = daemon
+    `mode` is "live" or "replay", which the page shows."""
+
+    def __init__(self, daemon, mode: str = "live") -> None:
+        self.daemon, self.mode = daemon, mode
+        self.latest: tuple | None = None
         self.active: dict[tuple[str, str], dict] = {}
         self.cleared: deque[dict] = deque(maxlen=CLEARED_SHOWN)
         self._clients: list[queue.Queue] = []
@@ -138,15 +141,15 @@ class LiveView:
         pass
 
     def publish(self, now: float, prediction) -> None:
-        """Called by the daemon after each cycle; hands the picture to every client without waiting."""
+        """Called by the daemon after each cycle; hands the picture to every client without waiting,
+        and keeps it for the next client to connect (a replay's feed may pause, or end, for long)."""
         with self._guard:
-            if not self._clients:
-                return
             d = self.daemon
             status = {"aircraft": len(d.tracks), "messages": sum(d.messages.values()), "rejects": d.rejects.total,
                       "alerts_raised": d.events["raised"], "cycle_p50_ms": d.cycle_stats.percentile_ms(50),
                       "cycle_p99_ms": d.cycle_stats.percentile_ms(99), "cycle_overruns": d.cycle_stats.overruns}
             picture = (now, prediction, list(self.active.values()), list(self.cleared), status, d.predictor.name)
+            self.latest = picture
             for client in list(self._clients):
                 try:
                     client.put_nowait(picture)
@@ -159,10 +162,13 @@ class LiveView:
                     log.info("web client dropped: it was not reading")
 
     def subscribe(self) -> queue.Queue | None:
+        """A new client's queue, holding the latest picture already; None when MAX_CLIENTS are served."""
         with self._guard:
             if len(self._clients) >= MAX_CLIENTS:
                 return None
             client: queue.Queue = queue.Queue(maxsize=CLIENT_QUEUE)
+            if self.latest is not None:
+                client.put_nowait(self.latest)
             self._clients.append(client)
             return client
 
@@ -197,8 +203,9 @@ class WebServer:
 
     `page` False serves /metrics alone (`run --metrics-port`)."""
 
-    def __init__(self, daemon, lock: threading.Lock, bind: str, port: int, page: bool = True) -> None:
-        view = LiveView(daemon) if page else None
+    def __init__(self, daemon, lock: threading.Lock, bind: str, port: int, page: bool = True,
+                 mode: str = "live") -> None:
+        view = LiveView(daemon, mode) if page else None
         if view is not None:
             daemon.alerts.sinks.append(view)
             daemon.cycle_listeners.append(view.publish)
@@ -241,7 +248,9 @@ class WebServer:
                     self.send_header("Content-Type", "text/event-stream")
                     self.send_header("Cache-Control", "no-store")
                     self.end_headers()
-                    self.wfile.write(b"retry: 2000\n\n")
+                    # First what the page says it shows ("live" or "replay"), then the latest picture
+                    # (already in the client's queue) at once.
+                    self.wfile.write(b"event: hello\ndata: " + json.dumps({"mode": view.mode}).encode() + b"\n\n")
                     self.wfile.flush()
                     while not stopping.is_set():
                         try:
