@@ -125,6 +125,7 @@ class LiveView(Sink):
 
     def __init__(self, site: geo.Site, *, mode: str) -> None:
         self.mode = mode
+        self.latest: tuple | None = None  # the last picture, for the next client to connect
         self.active: dict[tuple[str, str], dict] = {}
         self.cleared: deque[dict] = deque(maxlen=CLEARED_SHOWN)
         self._clients: list[queue.Queue] = []
@@ -143,12 +144,12 @@ class LiveView(Sink):
             self.active[event.aircraft] = record
 
     def publish(self, result: CycleResult, stats: Stats) -> None:
-        """The daemon's cycle listener; hands the picture to every client without waiting."""
+        """The daemon's cycle listener; hands the picture to every client without waiting, and keeps
+        it for the next client to connect (a replay's feed may pause, or end, for long)."""
         with self._guard:
-            if not self._clients:
-                return
             picture = (result.time, result.prediction, list(self.active.values()), list(self.cleared),
-                       page_status(stats), stats.predictor, self.mode)
+                       page_status(stats), stats.predictor)
+            self.latest = picture
             for client in list(self._clients):
                 try:
                     client.put_nowait(picture)
@@ -161,10 +162,13 @@ class LiveView(Sink):
                     log.info("web client dropped: it was not reading")
 
     def subscribe(self) -> queue.Queue | None:
+        """A new client's queue, holding the latest picture already; None when MAX_CLIENTS are served."""
         with self._guard:
             if len(self._clients) >= MAX_CLIENTS:
                 return None
             client: queue.Queue = queue.Queue(maxsize=CLIENT_QUEUE)
+            if self.latest is not None:
+                client.put_nowait(self.latest)
             self._clients.append(client)
             return client
 
@@ -176,7 +180,7 @@ class LiveView(Sink):
 
 def picture_json(picture) -> str:
     """One cycle as the page reads it: ENU metres, heights above the site, samples every 5 s."""
-    now, prediction, active, cleared, status, predictor, mode = picture
+    now, prediction, active, cleared, status, predictor = picture
     aircraft = []
     if prediction is not None:
         past = np.round(prediction.past_m, 1)
@@ -191,7 +195,7 @@ def picture_json(picture) -> str:
                 "samples": samples[k].tolist(),
             })
     return json.dumps({"time": now, "aircraft": aircraft, "alerts": active, "cleared": cleared,
-                       "status": status, "predictor": predictor, "mode": mode})
+                       "status": status, "predictor": predictor})
 
 
 class WebServer:
@@ -242,7 +246,9 @@ class WebServer:
                     self.send_header("Content-Type", "text/event-stream")
                     self.send_header("Cache-Control", "no-store")
                     self.end_headers()
-                    self.wfile.write(b"retry: 2000\n\n")
+                    # First what the page says it shows ("live" or "replay"), then the latest picture
+                    # (already in the client's queue) at once.
+                    self.wfile.write(b"event: hello\ndata: " + json.dumps({"mode": view.mode}).encode() + b"\n\n")
                     self.wfile.flush()
                     while not stopping.is_set():
                         try:
