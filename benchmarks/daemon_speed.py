@@ -13,7 +13,7 @@ import numpy as np
 
 from utm_predict import config
 from utm_predict.daemon import Daemon
-from utm_predict.core import AircraftClass
+from utm_predict.core import AircraftClass, AircraftId
 from utm_predict.core import Observation
 from utm_predict.mavlink.source import open_source
 from utm_predict.predict.registry import load_predictor
@@ -46,7 +46,7 @@ def cycle_times(n_aircraft: int, cfg: config.Config, seconds: int = 30, seed: in
     position = np.column_stack([rng.uniform(-half_side, half_side, (n_aircraft, 2)), rng.uniform(200, 1500, n_aircraft)])
     heading = rng.uniform(0, 2 * np.pi, n_aircraft)
     velocity = np.column_stack([40 * np.sin(heading), 40 * np.cos(heading), rng.normal(0, 2, n_aircraft)])
-    ids = [f"{0xA00000 + i:06X}" for i in range(n_aircraft)]
+    ids = [AircraftId.adsb(0xA00000 + i) for i in range(n_aircraft)]
     daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[])
     t0 = 1_767_225_600.0
     durations = []

@@ -46,7 +46,7 @@ import numpy as np
 from utm_predict import config
 from utm_predict.daemon import Daemon
 from utm_predict.offline import trajair
-from utm_predict.core import AircraftClass
+from utm_predict.core import AircraftClass, AircraftId
 from utm_predict.core import Observation
 from utm_predict.predict.base import PAST_STEPS, PastBatch
 from utm_predict.predict.registry import load_predictor
@@ -127,7 +127,7 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
         positions = np.concatenate([positions, uas_m])
         classes += [AircraftClass.UAV] * len(uas_m)
     velocity = np.gradient(positions, axis=1)  # m/s: 1 s apart
-    ids = [f"{0x100000 + i:06X}" for i in range(len(positions))]
+    ids = [AircraftId.adsb(0x100000 + i) for i in range(len(positions))]
     durations, stages, pairs = [], [], []
     detector = daemon.pipeline.detector
     for second in range(seconds):

@@ -35,7 +35,7 @@ from scipy.signal import savgol_filter
 
 from utm_predict import config
 from utm_predict.airspace import AirspaceRules
-from utm_predict.core import AircraftClass
+from utm_predict.core import AircraftClass, AircraftId
 from utm_predict.core import Observation
 from utm_predict.offline.trajair import SUBSETS, read_rows
 from utm_predict.rejects import Rejects
@@ -88,7 +88,7 @@ def run_filter(tracking: config.Tracking, cfg: config.Config, measured: list[np.
     table = TrackTable(tracking, cfg.identity, AirspaceRules.from_config(cfg), rejects)
     raw_err, filt_err, vel_err, innovation, spread = [], [], [], [], []
     for k, z in enumerate(measured):
-        aircraft = f"{k:06X}"
+        aircraft = AircraftId.adsb(k)
         for t in range(len(z)):
             if not table.update(Observation(aircraft, T0 + t, z[t], None, "adsb", AircraftClass.UNKNOWN)):
                 continue

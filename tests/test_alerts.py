@@ -10,6 +10,7 @@ import pytest
 from utm_predict import config
 from utm_predict.alerts import AlertManager, JsonlSink, LogSink, MemorySink
 from utm_predict.conflict import Conflict
+from utm_predict.core import AircraftId
 
 # Pinned, so the lifecycle is tested whatever the shipped defaults:
 # caution p ≥ 0.2 within 120 s, warning p ≥ 0.5 within 60 s; clear below 0.1 for 5 s.
@@ -19,7 +20,7 @@ LEVELS = [f"alert_levels={PINNED}", f"alert_levels_uas={PINNED}"]
 HYSTERESIS = ["hysteresis.clear_probability_factor=0.5", "hysteresis.clear_after_s=5", "hysteresis.raise_after_s=0"]
 CFG = config.load(overrides=[*LEVELS, *HYSTERESIS])
 T0 = 1_767_225_600.0
-PAIR = ("A1B2C3", "sys1")
+A1B2C3, SYS1 = PAIR = (AircraftId.adsb(0xA1B2C3), AircraftId.own_uav(1))
 
 
 SAMPLE_PAIRS = 10_000
@@ -41,7 +42,7 @@ def _run(manager: AlertManager, probabilities, predictor_of=None, t_los: float =
     out = []
     for k, p in enumerate(probabilities):
         conflicts = [] if p is None else [_conflict(p, t_los - k)]
-        for e in manager.update(T0 + k, conflicts, predictor_of or {"A1B2C3": "gmrnet", "sys1": "gmrnet"}):
+        for e in manager.update(T0 + k, conflicts, predictor_of or {A1B2C3: "gmrnet", SYS1: "gmrnet"}):
             out.append((k, e.event, e.level))
     return out
 
@@ -91,7 +92,7 @@ def test_each_episode_gets_its_own_stable_id() -> None:
 
 
 def test_mixed_predictors_are_named_together() -> None:
-    (event,) = _manager().update(T0, [_conflict(0.7)], {"A1B2C3": "gmrnet", "sys1": "cv"})
+    (event,) = _manager().update(T0, [_conflict(0.7)], {A1B2C3: "gmrnet", SYS1: "cv"})
     assert event.predictor == "cv+gmrnet"
 
 
@@ -99,7 +100,7 @@ def test_jsonl_record_has_the_documented_keys_in_order(tmp_path) -> None:
     path = tmp_path / "alerts.jsonl"
     path.write_text('{"earlier": "run"}\n')
     manager = _manager(JsonlSink(str(path)))
-    manager.update(T0 + 12.0, [_conflict(0.64127, 37.0)], {"A1B2C3": "gmrnet", "sys1": "gmrnet"})
+    manager.update(T0 + 12.0, [_conflict(0.64127, 37.0)], {A1B2C3: "gmrnet", SYS1: "gmrnet"})
     # Written and flushed before close: a crash now would lose nothing.
     lines = path.read_text().splitlines()
     assert lines[0] == '{"earlier": "run"}' and len(lines) == 2
@@ -118,7 +119,7 @@ def test_jsonl_record_has_the_documented_keys_in_order(tmp_path) -> None:
 def _clear_reason(tracked_at_clear: dict) -> str:
     """Raise at once, then no conflict for the hold time while `tracked_at_clear` are the tracked aircraft."""
     manager = _manager()
-    manager.update(T0, [_conflict(0.7)], {"A1B2C3": "cv", "sys1": "cv"})
+    manager.update(T0, [_conflict(0.7)], {A1B2C3: "cv", SYS1: "cv"})
     events = [e for k in range(1, 7) for e in manager.update(T0 + k, [], tracked_at_clear)]
     (cleared,) = events
     assert cleared.event == "cleared"
@@ -126,8 +127,8 @@ def _clear_reason(tracked_at_clear: dict) -> str:
 
 
 def test_cleared_events_say_why() -> None:
-    assert _clear_reason({"A1B2C3": "cv", "sys1": "cv"}) == "resolved"
-    assert _clear_reason({"A1B2C3": "cv"}) == "aircraft lost"
+    assert _clear_reason({A1B2C3: "cv", SYS1: "cv"}) == "resolved"
+    assert _clear_reason({A1B2C3: "cv"}) == "aircraft lost"
     assert _clear_reason({}) == "aircraft lost"  # fewer than two aircraft: the daemon predicts nothing
     manager = _manager()
     manager.update(T0, [_conflict(0.7)], lambda a: "cv")
@@ -183,12 +184,12 @@ def test_raise_waits_for_the_conflict_to_persist() -> None:
 
 def test_a_loss_of_separation_now_is_raised_without_waiting() -> None:
     manager = _confirming_manager(10)
-    events = manager.update(T0, [_conflict(1.0, current=True)], {"A1B2C3": "cv", "sys1": "cv"})
+    events = manager.update(T0, [_conflict(1.0, current=True)], {A1B2C3: "cv", SYS1: "cv"})
     assert [(e.event, e.level, e.current_los) for e in events] == [("raised", "warning", True),
                                                                     ("loss", "warning", True)]
 
 
-TRACKED = {"A1B2C3": "cv", "sys1": "cv"}
+TRACKED = {A1B2C3: "cv", SYS1: "cv"}
 
 
 def _feed(manager: AlertManager, conflicts) -> list:

@@ -18,6 +18,7 @@ import pytest
 from utm_predict import config
 from utm_predict.alerts import MAX_LINE_BYTES, AlertManager, JsonlSink
 from utm_predict.conflict import Conflict
+from utm_predict.core import AircraftId
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAD_ON = ROOT / "replay_logs" / "uas_head_on.tlog"
@@ -43,7 +44,8 @@ def _manager(path: Path) -> AlertManager:
 
 
 def _conflict(pair=("A1B2C3", "sys1")) -> Conflict:
-    return Conflict(pair, (15.0,) * 9, 10, 100.0, 10.0, False, False)  # meets the default caution level
+    aircraft = (AircraftId.from_text(pair[0]), AircraftId.from_text(pair[1]))
+    return Conflict(aircraft, (15.0,) * 9, 10, 100.0, 10.0, False, False)  # meets the default caution level
 
 
 def _lines(path: Path) -> list[str]:
@@ -99,8 +101,9 @@ def test_open_alerts_are_closed_at_the_first_cycle_before_its_events(tmp_path: P
     path.write_text("\n".join(earlier) + "\n")
     manager = _manager(path)
     restarted_at = T0 + 3600
-    events = manager.update(restarted_at, [_conflict(("A00001", "A00002"))], {"A00001": "cv", "A00002": "cv"})
-    manager.update(restarted_at + 1, [_conflict(("A00001", "A00002"))], {"A00001": "cv", "A00002": "cv"})
+    TRACKED = {AircraftId.adsb(0xA00001): "cv", AircraftId.adsb(0xA00002): "cv"}
+    events = manager.update(restarted_at, [_conflict(("A00001", "A00002"))], TRACKED)
+    manager.update(restarted_at + 1, [_conflict(("A00001", "A00002"))], TRACKED)
     written = [json.loads(line) for line in _lines(path)[len(earlier):-1]]
     restart, again = written[:2], written[2:]
     assert [(r["alert_id"], r["aircraft"], r["level"]) for r in restart] == [

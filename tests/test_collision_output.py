@@ -18,12 +18,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from utm_predict import config, geo
 from utm_predict.alerts import AlertEvent
+from utm_predict.core import AircraftId
 from utm_predict.mavlink import encode_adsb_vehicle
 from utm_predict.mavlink.collision import CollisionSink
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = config.load()  # levels advisory, caution, warning
 T0 = 1_767_225_600.0
+PAIR = (AircraftId.adsb(0xA1B2C3), AircraftId.own_uav(12))
 
 
 class BytesLink:
@@ -38,7 +40,7 @@ class BytesLink:
         self.closed = True
 
 
-def _event(kind: str, level: str, pair=("A1B2C3", "sys12")) -> AlertEvent:
+def _event(kind: str, level: str, pair=PAIR) -> AlertEvent:
     return AlertEvent(T0, kind, level, pair, 0.8, 37.0, 30.0, 140.2, 12.5, "cv", False, "abcd1234",
                       ("light", "uav"))
 
@@ -79,9 +81,9 @@ def test_each_event_names_each_aircraft_of_the_pair_as_the_threat() -> None:
 
 
 def test_a_loss_of_separation_is_the_highest_threat_and_its_clear_carries_no_left_over_figures() -> None:
-    loss = AlertEvent(T0, "loss", "warning", ("A1B2C3", "sys12"), 1.0, 0.0, 0.0, 20.0, 3.0, "cv", True, "abcd1234",
+    loss = AlertEvent(T0, "loss", "warning", PAIR, 1.0, 0.0, 0.0, 20.0, 3.0, "cv", True, "abcd1234",
                       ("light", "uav"))
-    cleared = AlertEvent(T0 + 40, "cleared", "warning", ("A1B2C3", "sys12"), None, None, None, None, None, "cv",
+    cleared = AlertEvent(T0 + 40, "cleared", "warning", PAIR, None, None, None, None, None, "cv",
                          False, "abcd1234", ("light", "uav"), "resolved")
     lost, _, clear, _ = _sent(loss, cleared)
     assert (lost.threat_level, lost.time_to_minimum_delta) == (mavlink.MAV_COLLISION_THREAT_LEVEL_HIGH, 0.0)
@@ -89,7 +91,7 @@ def test_a_loss_of_separation_is_the_highest_threat_and_its_clear_carries_no_lef
     assert all(math.isnan(v) for v in (clear.time_to_minimum_delta, clear.altitude_minimum_delta,
                                        clear.horizontal_minimum_delta))
     # A loss is HIGH whatever the level names say: the event itself is the most severe.
-    (low_named, _) = _sent(AlertEvent(T0, "loss", "advisory", ("A1B2C3", "sys12"), 1.0, 0.0, 0.0, 20.0, 3.0,
+    (low_named, _) = _sent(AlertEvent(T0, "loss", "advisory", PAIR, 1.0, 0.0, 0.0, 20.0, 3.0,
                                       "cv", True, "abcd1234", ("light", "uav")))
     assert low_named.threat_level == mavlink.MAV_COLLISION_THREAT_LEVEL_HIGH
 
@@ -175,9 +177,9 @@ def test_collision_names_twins_and_other_links_by_their_address_and_skips_remote
 
     from utm_predict.mavlink.collision import threat_of
 
-    assert threat_of("A1B2C3~2") == (mavlink.MAV_COLLISION_SRC_ADSB, 0xA1B2C3)
-    assert threat_of("sys7@2") == (mavlink.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, 7)
-    assert threat_of("rid:1596F350457AB") is None
+    assert threat_of(AircraftId.adsb(0xA1B2C3).twin_of()) == (mavlink.MAV_COLLISION_SRC_ADSB, 0xA1B2C3)
+    assert threat_of(AircraftId.own_uav(7, link=1)) == (mavlink.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, 7)
+    assert threat_of(AircraftId.remote_id("1596F350457AB")) is None
 
 
 def test_an_alert_between_a_remote_id_uav_and_adsb_traffic_sends_the_one_collision_it_can() -> None:
@@ -188,6 +190,7 @@ def test_an_alert_between_a_remote_id_uav_and_adsb_traffic_sends_the_one_collisi
 
     out = io.BytesIO()
     sink = CollisionSink(config.load().alert_levels, out, close_link=False)
-    sink.emit(AlertEvent(0.0, "raised", "caution", ("A1B2C3", "rid:1596F350457AB"), 0.5, 20.0, 15.0, 60.0, 10.0,
-                         "cv", False, "abc", ("light", "uav")))
+    pair = (AircraftId.adsb(0xA1B2C3), AircraftId.remote_id("1596F350457AB"))
+    sink.emit(AlertEvent(0.0, "raised", "caution", pair, 0.5, 20.0, 15.0, 60.0, 10.0, "cv", False, "abc",
+                         ("light", "uav")))
     assert sink.sent == 1 and sink.unnamed == 1 and len(out.getvalue()) > 0

@@ -41,7 +41,7 @@ def _run(tmp_path, flood: Callable[[int], Iterable[tuple[float, bytes]]]):
         for time, packet in flood(k):
             daemon.handle(time, decode(packet))
         heard = {"A1B2C3", "4D2F10"} if k >= INTRUDER_FROM_S else {"A1B2C3"}
-        tracked = tracked and heard <= {t.aircraft_id for t in daemon.tracks}
+        tracked = tracked and heard <= {str(t.aircraft_id) for t in daemon.tracks}
     daemon.finish()
     raised = [r["time"] for r in map(json.loads, alerts.read_text().splitlines())
               if r["event"] == "raised" and r["aircraft"] == ["4D2F10", "A1B2C3"]]

@@ -103,11 +103,12 @@ def test_plot_gives_each_separation_its_axis_shades_the_loss_and_names_the_alert
     from matplotlib.patches import Rectangle
 
     from utm_predict import config
+    from utm_predict.core import AircraftId
     from utm_predict.offline import encounter_plot
 
     cfg = config.load(overrides=["predictor=cv"])
     encounter = Path(__file__).resolve().parents[1] / "replay_logs" / "encounter_7days1_g24.tlog"
-    fig, line = encounter_plot.draw(cfg, encounter, ("A18148", "A384F6"))
+    fig, line = encounter_plot.draw(cfg, encounter, (AircraftId.adsb(0xA18148), AircraftId.adsb(0xA384F6)))
     plan, horizontal, vertical = fig.axes  # no twin axis
     assert horizontal.get_ylabel() == "horizontal separation, m" and vertical.get_ylabel() == "vertical separation, m"
     assert "(cv)" in horizontal.get_title() and "(first alert)" in line

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from utm_predict.alerts import JsonlSink
+from utm_predict.core import AircraftId
 from utm_predict.daemon import Daemon
 from utm_predict.mavlink import TlogWriter
 from utm_predict.predict.registry import load_predictor
@@ -59,7 +60,7 @@ def test_a_forger_at_the_same_instants_cannot_take_the_real_aircraft_s_place(tmp
     """300 m above, a forgery that took the real aircraft's track would hide the conflict (its
     vertical distance to the intruder is beyond the 76 m minimum)."""
     daemon, records = _encounter(tmp_path, np.array(offset), forger_first)
-    tracks = {t.aircraft_id: t.position for t in daemon.tracks}
+    tracks = {str(t.aircraft_id): t.position for t in daemon.tracks}
     assert sorted(tracks) == ["4D2F10", "A1B2C3", "A1B2C3~2"]
     last = real_at(39)
     (real_id,) = [a for a, p in tracks.items() if a != "4D2F10" and np.linalg.norm(p - last) < 50]
@@ -113,7 +114,7 @@ def test_jittered_reports_keep_one_track_near_the_aircraft(seed) -> None:
     for k in range(60):
         for receiver in (200, 201):
             daemon.handle(T0 + k, decode(adsb_packet(REAL, real_at(k) + _jittered(rng, 300.0), 90.0, receiver)))
-        assert [t.aircraft_id for t in daemon.tracks] == ["A1B2C3"]
-        errors.append(np.linalg.norm(daemon.tracks.track("A1B2C3").position - real_at(k)))
+        assert [str(t.aircraft_id) for t in daemon.tracks] == ["A1B2C3"]
+        errors.append(np.linalg.norm(daemon.tracks.track(AircraftId.adsb(0xA1B2C3)).position - real_at(k)))
     assert daemon.rejects.total == 0 and daemon.tracks.identity_conflicts_total == 0
     assert np.sqrt(np.mean(np.square(errors[20:]))) < 100.0

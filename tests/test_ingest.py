@@ -97,7 +97,7 @@ def test_reports_far_from_the_site_are_rejected_not_tracked() -> None:
     assert ingest.receive(T0, far) is None
     assert ingest.receive(T0, near) is not None
     assert ingest.rejects.counts["outside_site_area"] == 1
-    assert [t.aircraft_id for t in ingest.tracks] == ["ABCDEE"]
+    assert [str(t.aircraft_id) for t in ingest.tracks] == ["ABCDEE"]
 
 
 @pytest.mark.slow

@@ -7,7 +7,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from utm_predict import geo
-from utm_predict.core import AircraftClass
+from utm_predict.core import AircraftClass, AircraftId
 from utm_predict.mavlink import Decoder, encode_adsb_vehicle, encode_global_position_int
 from utm_predict.rejects import Rejects
 
@@ -38,7 +38,8 @@ def test_adsb_vehicle_round_trip_mavlink2(decoder):
     assert (msg.heading, msg.hor_velocity, msg.ver_velocity) == (9000, 3600, -250)
 
     obs = decoder.decode(msg, 1767225600.5)
-    assert obs.aircraft_id == "A1B2C3" and obs.source == "adsb" and obs.aircraft_class is AircraftClass.UNKNOWN
+    assert obs.aircraft_id == AircraftId.adsb(0xA1B2C3) and obs.source == "adsb"
+    assert obs.aircraft_class is AircraftClass.UNKNOWN
     assert obs.time == 1767225600.5 - 2  # when the receiver last heard it (tslc 2 s)
     np.testing.assert_allclose(obs.position, FRAME.to_enu(LAT, LON, ALT), atol=0.01)
     assert obs.position[2] == pytest.approx(ALT - FRAME.elevation_m)
@@ -50,7 +51,7 @@ def test_adsb_vehicle_round_trip_mavlink2(decoder):
 def test_adsb_course_and_small_icao(decoder):
     obs = decoder.decode(parse(encode_adsb_vehicle(0x00AB01, LAT, LON, ALT, heading_deg=225.0, speed_ms=10.0,
                                                    climb_ms=0.0)), 0.0)
-    assert obs.aircraft_id == "00AB01"
+    assert obs.aircraft_id == AircraftId.adsb(0x00AB01) and str(obs.aircraft_id) == "00AB01"
     np.testing.assert_allclose(obs.velocity, [-10 / math.sqrt(2), -10 / math.sqrt(2), 0.0], atol=1e-9)
 
 
@@ -61,7 +62,8 @@ def test_global_position_int_round_trip_mavlink1(decoder):
     assert msg.get_srcSystem() == 7
     assert (msg.vx, msg.vy, msg.vz) == (-200, 150, -325)  # NED cm/s: north, east, down
     obs = decoder.decode(msg, 5.0)
-    assert obs.aircraft_id == "sys7" and obs.source == "own_uav" and obs.aircraft_class is AircraftClass.UAV
+    assert obs.aircraft_id == AircraftId.own_uav(7) and obs.source == "own_uav"
+    assert obs.aircraft_class is AircraftClass.UAV
     np.testing.assert_allclose(obs.position, FRAME.to_enu(LAT, LON, ALT), atol=0.01)
     np.testing.assert_allclose(obs.velocity, [1.5, -2.0, 3.25])
 
@@ -128,7 +130,7 @@ def test_good_messages_decode_after_rejected_ones(decoder):
     packets = [encode_adsb_vehicle(1, 95.0, LON, ALT), encode_adsb_vehicle(2, LAT, LON, ALT),
                encode_global_position_int(3, 0.0, 0.0, ALT), encode_global_position_int(4, LAT, LON, ALT)]
     ids = [obs.aircraft_id for obs in (decoder.decode(parse(p), 0.0) for p in packets) if obs is not None]
-    assert ids == ["000002", "sys4"]
+    assert ids == [AircraftId.adsb(2), AircraftId.own_uav(4)]
     assert decoder.rejects.total == 2
 
 

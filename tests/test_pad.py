@@ -85,7 +85,7 @@ def _finish(daemon: Daemon, events: list, scene: Scene, tmp_path) -> tuple[list,
 
 def _parked(daemon: Daemon) -> dict[str, bool]:
     snapshot = daemon.tracks.snapshot(daemon.now)
-    return dict(zip(snapshot.ids, snapshot.airspace.parked.tolist()))
+    return dict(zip(map(str, snapshot.ids), snapshot.airspace.parked.tolist()))
 
 
 @pytest.mark.parametrize("landed", [lambda t: ON_GROUND, None], ids=["landed", "no-landed-state"])
@@ -102,7 +102,7 @@ def test_a_uav_on_its_pad_whose_armed_state_is_unknown_is_still_judged(gmrnet, t
     scene = _scene(_on_pad)
     daemon, events = scene.replay(gmrnet)
     raised, result = _finish(daemon, events, scene, tmp_path)
-    assert [e.aircraft for e in raised] == [("A0C172", "sys1")]
+    assert [tuple(map(str, e.aircraft)) for e in raised] == [("A0C172", "sys1")]
     (episode,) = result.episodes
     assert result.detected == 1 and episode.lead_time_s > 0
 
@@ -119,7 +119,7 @@ def test_a_uav_arming_and_climbing_as_the_departure_comes_is_alerted_before_the_
     daemon, events = scene.replay(gmrnet)
     raised, result = _finish(daemon, events, scene, tmp_path)
     (alert,) = raised
-    assert alert.aircraft == ("A0C172", "sys1")
+    assert tuple(map(str, alert.aircraft)) == ("A0C172", "sys1")
     (episode,) = result.episodes
     # Parked until it armed; alerted before the first second of the loss of separation.
     assert T0 + arm_s < alert.time < episode.start and episode.raised_at == alert.time
@@ -130,7 +130,7 @@ def test_a_uav_armed_on_its_pad_counts_as_airborne_where_it_stands(gmrnet, tmp_p
     scene = _scene(_on_pad, armed=lambda t: True, landed=lambda t: ON_GROUND)
     daemon, events = scene.replay(gmrnet)
     snapshot = daemon.tracks.snapshot(daemon.now)
-    assert dict(zip(snapshot.ids, snapshot.airspace.on_ground.tolist())) == {"A0C172": False, "sys1": False}
+    assert dict(zip(map(str, snapshot.ids), snapshot.airspace.on_ground.tolist())) == {"A0C172": False, "sys1": False}
     raised, result = _finish(daemon, events, scene, tmp_path)
     (alert,) = raised
     (episode,) = result.episodes
@@ -159,7 +159,7 @@ def test_a_heartbeat_from_another_link_or_component_parks_nobody(gmrnet, tmp_pat
     daemon, events = scene.replay(gmrnet)
     assert _parked(daemon) == {"A0C172": False, "sys1": False}
     raised, _ = _finish(daemon, events, scene, tmp_path)
-    assert [e.aircraft for e in raised] == [("A0C172", "sys1")]
+    assert [tuple(map(str, e.aircraft)) for e in raised] == [("A0C172", "sys1")]
 
 
 HEARTBEATS = {"no HEARTBEAT": None, "armed": True, "disarmed": False}

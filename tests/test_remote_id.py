@@ -60,7 +60,7 @@ def test_basic_id_then_location_round_trip(decoder):
     assert (msg.direction, msg.speed_horizontal, msg.speed_vertical) == (9000, 1250, -125)
 
     report = decoder.decode(msg)
-    assert report.uas_id == SERIAL and report.id_type == mavlink.MAV_ODID_ID_TYPE_SERIAL_NUMBER
+    assert report.aircraft_id.uas_id == SERIAL and report.id_type == mavlink.MAV_ODID_ID_TYPE_SERIAL_NUMBER
     assert report.ua_type == mavlink.MAV_ODID_UA_TYPE_AEROPLANE
     assert (report.lat_deg, report.lon_deg) == pytest.approx((LAT, LON), abs=1e-9)
     assert report.alt_msl_m == pytest.approx(412.5) and report.altitude_source == "barometric"
@@ -72,7 +72,7 @@ def test_basic_id_then_location_round_trip(decoder):
     assert report.timestamp_s == pytest.approx(1234.5)
     assert decoder.rejects.total == 0
     with pytest.raises(AttributeError):
-        report.uas_id = "other"
+        report.aircraft_id = None
 
 
 def test_course_to_enu(decoder):
@@ -102,7 +102,7 @@ def test_location_before_basic_id_rejected_and_counted(decoder):
     assert location(decoder) is None
     assert location(decoder) is None
     assert decoder.rejects.counts == {"remote_id_no_basic_id": 2}
-    assert location(known(decoder)).uas_id == SERIAL
+    assert location(known(decoder)).aircraft_id.uas_id == SERIAL
 
 
 def test_transmitters_keyed_by_id_or_mac_else_link_source(decoder):
@@ -110,37 +110,37 @@ def test_transmitters_keyed_by_id_or_mac_else_link_source(decoder):
     known(decoder, b"", "LINKUAS2", system_id=8, component_id=236)
     known(decoder, MAC, SERIAL, system_id=7, component_id=236)
     assert len(decoder) == 3
-    assert location(decoder, b"", system_id=7, component_id=236).uas_id == "LINKUAS1"
-    assert location(decoder, b"", system_id=8, component_id=236).uas_id == "LINKUAS2"
+    assert location(decoder, b"", system_id=7, component_id=236).aircraft_id.uas_id == "LINKUAS1"
+    assert location(decoder, b"", system_id=8, component_id=236).aircraft_id.uas_id == "LINKUAS2"
     # A relayed aircraft is its own transmitter, whichever receiver relays it.
-    assert location(decoder, MAC, system_id=9, component_id=1).uas_id == SERIAL
+    assert location(decoder, MAC, system_id=9, component_id=1).aircraft_id.uas_id == SERIAL
     assert location(decoder, bytes.fromhex("a4c138000001")) is None
     assert decoder.rejects.counts == {"remote_id_no_basic_id": 1}
 
 
 def test_several_basic_ids_report_the_serial_number(decoder):
     known(decoder, uas_id="FIN87astrdge12k8", id_type=mavlink.MAV_ODID_ID_TYPE_CAA_REGISTRATION_ID)
-    assert location(decoder).uas_id == "FIN87astrdge12k8"
+    assert location(decoder).aircraft_id.uas_id == "FIN87astrdge12k8"
     known(decoder)
     known(decoder, uas_id="FIN87astrdge12k8", id_type=mavlink.MAV_ODID_ID_TYPE_CAA_REGISTRATION_ID)
     report = location(decoder)
-    assert report.uas_id == SERIAL and report.id_type == mavlink.MAV_ODID_ID_TYPE_SERIAL_NUMBER
+    assert report.aircraft_id.uas_id == SERIAL and report.id_type == mavlink.MAV_ODID_ID_TYPE_SERIAL_NUMBER
 
 
 def test_binary_id_types_in_text_form(decoder):
     text_uuid = "5f3b9a2e-0c1d-4e8f-9a7b-123456789abc"
     known(decoder, uas_id=text_uuid, id_type=mavlink.MAV_ODID_ID_TYPE_UTM_ASSIGNED_UUID)
-    assert location(decoder).uas_id == text_uuid
+    assert location(decoder).aircraft_id.uas_id == text_uuid
     session = "01" + "ab" * 19
     other = bytes.fromhex("0a0b0c0d0e0f")
     known(decoder, other, session, id_type=mavlink.MAV_ODID_ID_TYPE_SPECIFIC_SESSION_ID)
-    assert location(decoder, other).uas_id == session
+    assert location(decoder, other).aircraft_id.uas_id == session
 
 
 def test_uas_id_padding_stripped(decoder):
     msg = tampered(encode_open_drone_id_basic_id(MAC, SERIAL), uas_id=b"  ABC123 \x00\x00".ljust(20, b"\x00"))
     decoder.decode(msg)
-    assert location(decoder).uas_id == "ABC123"
+    assert location(decoder).aircraft_id.uas_id == "ABC123"
 
 
 def test_lat_lon_invalid_values_rejected(decoder):
@@ -229,8 +229,8 @@ def test_table_bounded_under_a_flood_of_ids(decoder):
     assert len(decoder) == MAX_TRANSMITTERS
     assert location(decoder, (0).to_bytes(4, "big") + b"\x01") is None
     latest = location(decoder, (flood - 1).to_bytes(4, "big") + b"\x01")
-    assert latest.uas_id == f"FLOOD{flood - 1:06d}"
-    assert location(decoder).uas_id == SERIAL
+    assert latest.aircraft_id.uas_id == f"FLOOD{flood - 1:06d}"
+    assert location(decoder).aircraft_id.uas_id == SERIAL
     assert decoder.rejects.counts == {"remote_id_no_basic_id": 1}
 
 
@@ -239,7 +239,7 @@ def test_small_table():
     for name in (b"a", b"b", b"c"):
         known(decoder, name, name.decode().upper() * 4)
     assert len(decoder) == 2
-    assert location(decoder, b"a") is None and location(decoder, b"c").uas_id == "CCCC"
+    assert location(decoder, b"a") is None and location(decoder, b"c").aircraft_id.uas_id == "CCCC"
 
 
 @pytest.mark.parametrize("fields, reason", [
@@ -272,7 +272,7 @@ def test_through_a_tlog(tmp_path, decoder):
     rejects = Rejects()
     reports = [decoder.decode(msg) for _, msg in read_tlog(path, rejects)]
     assert rejects.total == 0 and reports[0] is None
-    assert reports[1].uas_id == SERIAL and reports[1].alt_msl_m == pytest.approx(400.0)
+    assert reports[1].aircraft_id.uas_id == SERIAL and reports[1].alt_msl_m == pytest.approx(400.0)
 
 
 def test_encoders_validate_their_inputs():

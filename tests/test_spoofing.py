@@ -9,6 +9,7 @@ import pytest
 from utm_predict import config, geo
 from utm_predict.daemon import Daemon
 from utm_predict.alerts import JsonlSink
+from utm_predict.core import AircraftId
 from utm_predict.mavlink.tlog import encode_global_position_int
 from utm_predict.predict.registry import load_predictor
 from reports import PARSER, T0, adsb
@@ -42,8 +43,8 @@ def test_a_forged_stream_under_a_real_address_does_not_hide_its_conflict(tmp_pat
     # The real aircraft, tracked as the suspect twin, alerts against its intruder before they meet.
     assert [r["aircraft"] for r in raised_before_loss] == [["4D2F10", "A1B2C3~2"]]
     # Both tracks are live; the forged one is still where it was put.
-    assert {t.aircraft_id for t in daemon.tracks} == {"A1B2C3", "A1B2C3~2", "4D2F10"}
-    assert abs(daemon.tracks.track("A1B2C3").position[0] - 8000.0) < 50
+    assert {str(t.aircraft_id) for t in daemon.tracks} == {"A1B2C3", "A1B2C3~2", "4D2F10"}
+    assert abs(daemon.tracks.track(AircraftId.adsb(0xA1B2C3)).position[0] - 8000.0) < 50
     assert daemon.tracks.identity_conflicts_total == 1
 
 
@@ -55,8 +56,8 @@ def test_without_a_second_stream_a_real_jump_still_restarts_the_track() -> None:
     daemon.handle(T0, adsb(frame, REAL, 8000.0, 8000.0, speed_ms=0.0))
     for k in range(1, 12):
         daemon.handle(T0 + k, adsb(frame, REAL, 50.0 * k, 0.0, heading_deg=90.0, speed_ms=50.0))
-    assert [t.aircraft_id for t in daemon.tracks] == ["A1B2C3"]
-    assert abs(daemon.tracks.track("A1B2C3").position[0] - 550.0) < 50
+    assert [str(t.aircraft_id) for t in daemon.tracks] == ["A1B2C3"]
+    assert abs(daemon.tracks.track(AircraftId.adsb(0xA1B2C3)).position[0] - 550.0) < 50
     assert daemon.tracks.identity_conflicts_total == 0
 
 
@@ -71,7 +72,7 @@ def test_a_link_reports_only_the_sources_it_may_carry() -> None:
     assert daemon.rejects.counts["source not allowed on link"] == 1 and len(daemon.tracks) == 0
     daemon.handle(T0 + 1, uav, 1)
     daemon.handle(T0 + 1, adsb(frame, REAL, 0.0, 0.0), 0)
-    assert sorted(t.aircraft_id for t in daemon.tracks) == ["A1B2C3", "sys7@2"]
+    assert sorted(str(t.aircraft_id) for t in daemon.tracks) == ["A1B2C3", "sys7@2"]
 
 
 def test_link_settings_come_from_the_config_file_and_a_bad_source_is_named(tmp_path) -> None:
@@ -128,5 +129,5 @@ def test_a_flood_from_one_sender_is_capped_and_the_others_still_get_through(tmp_
         for time, msg in source:
             daemon.handle(time, msg)
     assert daemon.rejects.counts["rate cap: sender"] == 5 * (2000 - 50)
-    assert "sys7" in {t.aircraft_id for t in daemon.tracks}
+    assert "sys7" in {str(t.aircraft_id) for t in daemon.tracks}
     assert daemon.cycle_stats.count >= 4

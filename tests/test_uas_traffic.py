@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 import uas_scenes
 from uas_scenes import CFG, T0, Scene
 from utm_predict import config
+from utm_predict.core import AircraftId
 from utm_predict.offline import alert_quality
 from utm_predict.daemon import Daemon
 from utm_predict.mavlink import TlogWriter, encode_adsb_vehicle
@@ -45,7 +46,7 @@ def test_two_low_slow_uavs_head_on_are_alerted_before_they_lose_separation(gmrne
     scene = uas_scenes.two_uavs_head_on(lateral_m=20.0)
     daemon, events = scene.replay(gmrnet)
     (raised,) = _raised(events)
-    assert raised.aircraft == ("sys1", "sys2") and raised.classes == ("uav", "uav")
+    assert tuple(map(str, raised.aircraft)) == ("sys1", "sys2") and raised.classes == ("uav", "uav")
     assert raised.predictor == "cv"  # GMR-net learnt manned fixed-wing traffic, not UAVs
     result = _score(scene, events, tmp_path)
     (episode,) = result.episodes
@@ -66,7 +67,7 @@ def test_a_hovering_uav_is_alerted_against_a_low_helicopter_passing_it(gmrnet, t
     scene = uas_scenes.hover_under_helicopter()
     _, events = scene.replay(gmrnet)
     (raised,) = _raised(events)
-    assert raised.aircraft == ("A12345", "sys1") and raised.classes == ("rotorcraft", "uav")
+    assert tuple(map(str, raised.aircraft)) == ("A12345", "sys1") and raised.classes == ("rotorcraft", "uav")
     result = _score(scene, events, tmp_path)
     assert result.detected == len(result.episodes) == 1 and result.episodes[0].lead_time_s >= 10
 
@@ -76,26 +77,26 @@ def test_a_uav_and_its_own_adsb_out_are_one_aircraft(gmrnet, tmp_path, caplog) -
     with caplog.at_level(logging.INFO, logger="utm_predict.tracking"):
         daemon, events = scene.replay(gmrnet)
     assert events == []
-    assert daemon.tracks.fusions == 1 and [t.aircraft_id for t in daemon.tracks] == ["sys1"]
+    assert daemon.tracks.fusions == 1 and [str(t.aircraft_id) for t in daemon.tracks] == ["sys1"]
     assert sum("one aircraft" in r.getMessage() for r in caplog.records) == 1
-    assert daemon.tracks.superseded["AE2F02"] > 100  # its reports wait while sys1's own link is live
+    assert daemon.tracks.superseded[AircraftId.adsb(0xAE2F02)] > 100  # its reports wait while sys1's own link is live
     result = _score(scene, events, tmp_path)
     assert result.episodes == () and result.alerts == ()
 
 
 def test_a_uav_and_its_own_remote_id_broadcast_are_one_aircraft(gmrnet) -> None:
     daemon, events = uas_scenes.own_remote_id().replay(gmrnet)
-    assert events == [] and daemon.tracks.fusions == 1 and [t.aircraft_id for t in daemon.tracks] == ["sys2"]
+    assert events == [] and daemon.tracks.fusions == 1 and [str(t.aircraft_id) for t in daemon.tracks] == ["sys2"]
 
 
 def test_the_config_can_name_one_aircraft_heard_on_two_sources(gmrnet) -> None:
     mapped = config.load(overrides=["identity.auto_fuse=false", "identity.same_aircraft=[[sys1, AE2F02]]"])
     daemon, events = uas_scenes.own_adsb_out().replay(gmrnet, mapped)
-    assert events == [] and daemon.tracks.fusions == 0 and [t.aircraft_id for t in daemon.tracks] == ["sys1"]
+    assert events == [] and daemon.tracks.fusions == 0 and [str(t.aircraft_id) for t in daemon.tracks] == ["sys1"]
     # Without either, the aircraft is in conflict with itself for the whole flight.
     alone = config.load(overrides=["identity.auto_fuse=false"])
     _, events = uas_scenes.own_adsb_out().replay(gmrnet, alone)
-    assert [e.aircraft for e in _raised(events)] == [("AE2F02", "sys1")]
+    assert [tuple(map(str, e.aircraft)) for e in _raised(events)] == [("AE2F02", "sys1")]
 
 
 def test_a_uav_converging_on_another_is_never_fused_with_it(gmrnet, tmp_path) -> None:
@@ -103,7 +104,7 @@ def test_a_uav_converging_on_another_is_never_fused_with_it(gmrnet, tmp_path) ->
     scene = uas_scenes.remote_id_converging()
     daemon, events = scene.replay(gmrnet)
     (raised,) = _raised(events)
-    assert raised.aircraft == ("rid:1581F5FKD229400CN", "sys3") and raised.classes == ("uav", "uav")
+    assert tuple(map(str, raised.aircraft)) == ("rid:1581F5FKD229400CN", "sys3") and raised.classes == ("uav", "uav")
     assert daemon.tracks.fusions == 0
     result = _score(scene, events, tmp_path)
     assert result.detected == len(result.episodes) == 1 and result.episodes[0].lead_time_s >= 10
@@ -131,7 +132,7 @@ def test_a_uav_the_link_says_is_flying_is_not_on_the_ground_at_any_height(gmrnet
         scene.uav(1, t, [-300.0 + 8.0 * t, 0.0, 3.0], [8.0, 0.0, 0.0])
         scene.uav(2, t + 0.5, [300.0 - 8.0 * (t + 0.5), 5.0, 3.0], [-8.0, 0.0, 0.0])
     _, events = scene.replay(gmrnet)
-    assert [e.aircraft for e in _raised(events)] == [("sys1", "sys2")]
+    assert [tuple(map(str, e.aircraft)) for e in _raised(events)] == [("sys1", "sys2")]
 
 
 def test_icao_address_zero_is_rejected_and_merges_nothing(gmrnet) -> None:
@@ -149,7 +150,7 @@ def test_uavs_sharing_a_system_id_on_two_links_are_two_tracks(gmrnet) -> None:
         scene.uav(1, t, [-500.0, 0.0, 40.0], [0.0, 5.0, 0.0], link=0)
         scene.uav(1, t + 0.1, [500.0, 0.0, 40.0], [0.0, -5.0, 0.0], link=1)
     daemon, _ = scene.replay(gmrnet)
-    assert sorted(t.aircraft_id for t in daemon.tracks) == ["sys1", "sys1@2"]
+    assert sorted(str(t.aircraft_id) for t in daemon.tracks) == ["sys1", "sys1@2"]
     assert daemon.rejects.total == 0
 
 
@@ -167,7 +168,7 @@ def test_stale_and_impossible_adsb_reports(gmrnet) -> None:
     send(0.0, report_age_s=200)
     assert daemon.rejects.counts["adsb_report_too_old"] == 1 and len(daemon.tracks) == 0
     send(1.0, report_age_s=3)
-    assert daemon.tracks.track("A1B2C3").time == T0 + 1.0 - 3  # placed when the receiver heard it
+    assert daemon.tracks.track(AircraftId.adsb(0xA1B2C3)).time == T0 + 1.0 - 3  # placed when the receiver heard it
     send(2.0, alt=0.0)  # 0 m MSL at a 380 m field
     assert daemon.rejects.counts["altitude_below_field"] == 1
 
@@ -197,10 +198,10 @@ def test_the_scorer_and_the_daemon_use_the_same_airspace_rules(gmrnet, tmp_path)
     truth = alert_quality.read_truth(CFG, scene.write(tmp_path / "scene.tlog"))
     last = {truth.ids[a]: row for row, a in enumerate(truth.aircraft)}  # each aircraft's last second
     for k, aircraft in enumerate(snapshot.ids):
-        row = last[aircraft]
+        row = last[str(aircraft)]
         for field in dataclasses.fields(snapshot.airspace):
             assert getattr(snapshot.airspace, field.name)[k] == getattr(truth.state, field.name)[row], \
                 (aircraft, field.name)
-    assert dict(zip(snapshot.ids, snapshot.airspace.on_ground.tolist())) == {
+    assert dict(zip(map(str, snapshot.ids), snapshot.airspace.on_ground.tolist())) == {
         "A12345": False, "sys1": False, "sys4": True, "sys5": True, "sys6": False}
-    assert [a for a, parked in zip(snapshot.ids, snapshot.airspace.parked.tolist()) if parked] == ["sys4", "sys5"]
+    assert [str(a) for a, parked in zip(snapshot.ids, snapshot.airspace.parked.tolist()) if parked] == ["sys4", "sys5"]

@@ -193,5 +193,5 @@ def test_plot_draws_an_encounter_at_its_first_alert(tmp_path, capsys) -> None:
     line = capsys.readouterr().out
     assert "A18148–AC4208" in line and "(first alert)" in line and "alert events" in line
     assert out.stat().st_size > 20_000
-    assert cli.main(["plot", str(ENCOUNTER), "--pair", "AC4208,NOSUCH", "--out", str(out)]) == 2
+    assert cli.main(["plot", str(ENCOUNTER), "--pair", "AC4208,ABCDEF", "--out", str(out)]) == 2
     assert "never tracked at the same time" in capsys.readouterr().err

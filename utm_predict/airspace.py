@@ -78,7 +78,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from utm_predict.config import Config, Ground, Identity, Separation
-from utm_predict.core import AircraftClass, is_twin, twin_base
+from utm_predict.core import AircraftClass, AircraftId
 
 # A UAV reporting less than this height above its take-off point, and slower than
 # UAV_STILL_SPEED_MS, sits on its pad: GNSS/baro height noise is about a metre.
@@ -199,10 +199,10 @@ def together(identity: Identity, gap_m: np.ndarray, velocity_gap_ms: np.ndarray)
 SOURCE_PRIORITY = {"own_uav": 0, "remote_id": 1, "adsb": 2}
 
 
-def twin_pairs(ids: Sequence[str]) -> np.ndarray:
+def twin_pairs(ids: Sequence[AircraftId]) -> np.ndarray:
     """Rule 3's twins: (P, 2) index pairs of an id and its suspect twin, both in `ids`."""
     index = {a: k for k, a in enumerate(ids)}
-    pairs = [(index[twin_base(a)], k) for k, a in enumerate(ids) if is_twin(a) and twin_base(a) in index]
+    pairs = [(index[a.base], k) for k, a in enumerate(ids) if a.twin and a.base in index]
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
 

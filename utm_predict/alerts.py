@@ -44,6 +44,7 @@ from typing import Protocol
 
 from utm_predict.config import AlertLevel, Hysteresis
 from utm_predict.conflict import Conflict
+from utm_predict.core import AircraftId
 
 log = logging.getLogger("utm_predict.alerts")
 
@@ -73,7 +74,7 @@ class AlertEvent:
     time: float  # message time, Unix s
     event: str  # raised | updated | loss | cleared
     level: str
-    aircraft: tuple[str, str]  # sorted
+    aircraft: tuple[AircraftId, AircraftId]  # sorted
     probability: float | None
     time_to_los_s: float | None
     earliest_time_to_los_s: float | None
@@ -90,7 +91,7 @@ class AlertEvent:
             "time": self.time,
             "event": self.event,
             "level": self.level,
-            "aircraft": list(self.aircraft),
+            "aircraft": [str(a) for a in self.aircraft],
             "probability": _rounded(self.probability, 3),
             "time_to_los_s": self.time_to_los_s,
             "earliest_time_to_los_s": self.earliest_time_to_los_s,
@@ -177,9 +178,7 @@ class JsonlSink:
 
         Only the first call writes anything."""
         for record in self._open_alerts.values():
-            self.emit(AlertEvent(now, "cleared", record["level"], tuple(record["aircraft"]), None, None, None, None,
-                                 None, record.get("predictor"), None, record["alert_id"],
-                                 tuple(record.get("classes") or ("unknown", "unknown")), "restart"))
+            self.notice(_restart_clear(record, now))
         if self._open_alerts:
             log.info("alerts file %s: closed %d alert(s) an earlier run left open (reason restart)",
                      self.path, len(self._open_alerts))
@@ -199,6 +198,16 @@ class JsonlSink:
             self._file.flush()
         else:
             self._file.close()
+
+
+def _restart_clear(record: dict, now: float) -> dict:
+    """The `cleared` record (reason restart) of an alert an earlier run left open, as `AlertEvent.to_dict`
+    lays one out: the aircraft as the earlier run named them (this run never tracked them)."""
+    return {"time": now, "event": "cleared", "level": record["level"], "aircraft": record["aircraft"],
+            "probability": None, "time_to_los_s": None, "earliest_time_to_los_s": None, "min_horizontal_m": None,
+            "min_vertical_m": None, "predictor": record.get("predictor"), "current_los": None,
+            "alert_id": record["alert_id"], "classes": list(record.get("classes") or ("unknown", "unknown")),
+            "reason": "restart"}
 
 
 def _scan(path: str) -> tuple[dict[tuple, dict], bool, int]:
@@ -293,8 +302,8 @@ class _Alert:
     __slots__ = ("alert_id", "pair", "uas", "level", "conflict", "predictor", "classes", "below_since",
                  "released_since", "reported_time_to_los_s", "reported_at", "in_loss")
 
-    def __init__(self, alert_id: str, pair: tuple[str, str], level: int, conflict: Conflict, predictor: str,
-                 classes: tuple[str, str]) -> None:
+    def __init__(self, alert_id: str, pair: tuple[AircraftId, AircraftId], level: int, conflict: Conflict,
+                 predictor: str, classes: tuple[str, str]) -> None:
         self.alert_id = alert_id
         self.pair = pair
         self.uas = conflict.uas_minima  # judged with the UAS levels
@@ -335,12 +344,12 @@ class AlertManager:
         self.levels_uas = tuple(levels_uas)
         self.hysteresis = hysteresis
         self.sinks = list(sinks)
-        self._alerts: dict[tuple[str, str], _Alert] = {}
-        self._qualifying_since: dict[tuple[str, str], float] = {}  # pairs without an alert yet
+        self._alerts: dict[tuple[AircraftId, AircraftId], _Alert] = {}
+        self._qualifying_since: dict[tuple[AircraftId, AircraftId], float] = {}  # pairs without an alert yet
         self._started = False
 
     @property
-    def active(self) -> dict[tuple[str, str], str]:
+    def active(self) -> dict[tuple[AircraftId, AircraftId], str]:
         """Pairs with a live alert → their level name."""
         return {pair: self.levels[a.level].name for pair, a in self._alerts.items()}
 
@@ -359,8 +368,8 @@ class AlertManager:
         return -1
 
     def update(self, now: float, conflicts: list[Conflict],
-               predictor_of: Callable[[str], str] | Mapping[str, str],
-               class_of: Mapping[str, str] | None = None) -> list[AlertEvent]:
+               predictor_of: Callable[[AircraftId], str] | Mapping[AircraftId, str],
+               class_of: Mapping[AircraftId, str] | None = None) -> list[AlertEvent]:
         """Advance every pair's alert to `now`; emits and returns the events, sorted by pair.
 
         predictor_of: aircraft id → the predictor of its samples; class_of: aircraft id → its class.
@@ -479,6 +488,6 @@ class AlertManager:
         events.append(event)
 
 
-def _alert_id(pair: tuple[str, str], raised_at: float) -> str:
+def _alert_id(pair: tuple[AircraftId, AircraftId], raised_at: float) -> str:
     """Short id of one pair episode, the same on every replay of the same input."""
     return hashlib.blake2s(f"{pair[0]}|{pair[1]}|{raised_at!r}".encode(), digest_size=4).hexdigest()

@@ -239,9 +239,12 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "plot":
         from utm_predict.offline import encounter_plot
 
-        pair = tuple(a.strip() for a in args.pair.split(","))
-        if len(pair) != 2 or not all(pair):
+        from utm_predict.core import AircraftId
+
+        names = [a.strip() for a in args.pair.split(",")]
+        if len(names) != 2 or not all(names):
             raise ValueError(f"--pair takes two aircraft ids, e.g. A18148,AC4208; got {args.pair!r}")
+        pair = (AircraftId.from_text(names[0]), AircraftId.from_text(names[1]))
         cfg = config_module.load(args.config, args.overrides)
         print(encounter_plot.plot(cfg, args.tlog, pair, args.out, at=args.at))
         return 0

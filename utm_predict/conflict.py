@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 
 from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.config import Separation
+from utm_predict.core import AircraftId
 
 # Elements of one (pairs × S × S × seconds) block: bounds the narrow phase's memory.
 CHUNK_ELEMENTS = 4_000_000
@@ -52,7 +53,7 @@ class Conflict:
                       the UAS alert levels.
     """
 
-    aircraft: tuple[str, str]  # sorted
+    aircraft: tuple[AircraftId, AircraftId]  # sorted
     first_loss_s: tuple[float, ...]
     sample_pairs: int
     min_horizontal_m: float
@@ -96,7 +97,7 @@ class ConflictDetector:
         self.last_candidate_pairs = 0
         self.last_broad_s = self.last_narrow_s = 0.0
 
-    def detect(self, ids: list[str], now_positions: np.ndarray, samples: np.ndarray, state: AirspaceState,
+    def detect(self, ids: list[AircraftId], now_positions: np.ndarray, samples: np.ndarray, state: AirspaceState,
                exempt: np.ndarray | None = None) -> list[Conflict]:
         """Conflicts sorted by pair.
 

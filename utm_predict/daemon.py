@@ -25,6 +25,7 @@ from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.alerts import AlertEvent, AlertManager, JsonlSink, LogSink
 from utm_predict.config import Config
 from utm_predict.conflict import Conflict, ConflictDetector
+from utm_predict.core import AircraftId
 from utm_predict.ingest import Ingest
 from utm_predict.mavlink import collision
 from utm_predict.mavlink.record import TlogRecorder
@@ -95,14 +96,14 @@ def scenes(now_km: np.ndarray) -> np.ndarray:
 class CyclePrediction:
     """One cycle's aircraft and their predicted futures: what conflict detection reads."""
 
-    ids: list[str]
+    ids: list[AircraftId]  # sorted
     positions_m: np.ndarray  # (N, 3) ENU now
     past_m: np.ndarray  # (N, 11, 3) ENU, the last 11 s of each track at 1 Hz
     samples_m: np.ndarray  # (N, S, 120, 3) ENU at t+1 … t+120 s
     airspace: AirspaceState  # who is on the ground, who is manned
     pending: np.ndarray  # (P, 2) index pairs that may be one aircraft: never compared
-    predictor_of: dict[str, str]  # aircraft → the predictor that produced its samples
-    class_of: dict[str, str]  # aircraft → its class
+    predictor_of: dict[AircraftId, str]  # aircraft → the predictor that produced its samples
+    class_of: dict[AircraftId, str]  # aircraft → its class
 
 
 class AlertPipeline:
@@ -211,7 +212,7 @@ class Daemon:
     def _report_identity_conflicts(self) -> None:
         """Each new identity-conflict episode to the alerts file (the tracker logged it)."""
         for time, aircraft_id, twin_id, apart_m in self.tracks.identity_conflicts:
-            record = {"time": time, "event": "identity_conflict", "aircraft": [aircraft_id, twin_id],
+            record = {"time": time, "event": "identity_conflict", "aircraft": [str(aircraft_id), str(twin_id)],
                       "apart_m": round(apart_m, 1)}
             for sink in self.alerts.sinks:
                 if hasattr(sink, "notice"):

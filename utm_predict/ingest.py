@@ -25,7 +25,7 @@ import numpy as np
 from utm_predict import geo
 from utm_predict.airspace import AirspaceRules
 from utm_predict.config import SOURCES, Config
-from utm_predict.core import Observation
+from utm_predict.core import AircraftId, Observation
 from utm_predict.mavlink.decode import Decoder
 from utm_predict.mavlink.limits import RateCaps
 from utm_predict.mavlink.tlog import MAX_BACKSTEP_S
@@ -95,7 +95,7 @@ class Ingest:
         self.messages: Counter[str] = Counter()
         self.now: float | None = None
         self.recordings = 1
-        self._seen: OrderedDict[str, None] = OrderedDict()
+        self._seen: OrderedDict[AircraftId, None] = OrderedDict()
         self.aircraft_seen = 0
         self._failed_kinds: set[str] = set()
 
@@ -156,7 +156,7 @@ class Ingest:
         self._remember(track_id)
         return obs
 
-    def _remember(self, track_id: str) -> None:
+    def _remember(self, track_id: AircraftId) -> None:
         if track_id in self._seen:
             self._seen.move_to_end(track_id)
             return

@@ -62,7 +62,7 @@ from scipy.spatial import cKDTree
 from utm_predict import airspace
 from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.config import Identity, Tracking
-from utm_predict.core import AircraftClass, Observation, is_twin, twin_id
+from utm_predict.core import AircraftClass, AircraftId, Observation
 from utm_predict.rejects import Rejects
 
 log = logging.getLogger("utm_predict.tracking")
@@ -126,7 +126,7 @@ class TrackSnapshot:
     """
 
     time: float
-    ids: list[str]
+    ids: list[AircraftId]  # sorted
     positions: np.ndarray
     velocities: np.ndarray
     complete: np.ndarray
@@ -202,7 +202,7 @@ class Track:
                  "last_misses", "scatter", "scatter_samples", "noise_h", "noise_peak", "reports", "on_ground",
                  "speed", "run")
 
-    def __init__(self, aircraft_id: str, obs: Observation, kf: KalmanState, noise_h: float) -> None:
+    def __init__(self, aircraft_id: AircraftId, obs: Observation, kf: KalmanState, noise_h: float) -> None:
         self.aircraft_id = aircraft_id
         self.source = obs.source
         self.aircraft_class = obs.aircraft_class
@@ -277,6 +277,15 @@ def _distance2(mx: float, my: float, mz: float, vx: float, vy: float, vz: float,
     return horizontal + mz * mz / (var_v + time_var * vz * vz)
 
 
+def configured_alias(identity: Identity) -> dict[AircraftId, AircraftId]:
+    """`identity.same_aircraft` as folded id → the id it is folded into. Raises ValueError for text
+    that names no aircraft."""
+    try:
+        return {AircraftId.from_text(folded): AircraftId.from_text(kept) for kept, folded in identity.same_aircraft}
+    except ValueError as exc:
+        raise ValueError(f"identity.same_aircraft: {exc}") from None
+
+
 class TrackTable:
     """Tracks by aircraft id, fed one observation at a time."""
 
@@ -285,15 +294,16 @@ class TrackTable:
         self.identity = identity
         self.rules = rules
         self.rejects = rejects
-        self._tracks: dict[str, Track] = {}
-        self._configured_alias = {folded: kept for kept, folded in identity.same_aircraft}
+        self._tracks: dict[AircraftId, Track] = {}
+        self._configured_alias = configured_alias(identity)
         self._alias = dict(self._configured_alias)  # id → the track it is folded into
-        self._together_since: dict[tuple[str, str], float] = {}  # pairs together since both began
-        self._apart: set[tuple[str, str]] = set()  # pairs that were ever apart: two aircraft
+        self._together_since: dict[tuple[AircraftId, AircraftId], float] = {}  # pairs together since both began
+        self._apart: set[tuple[AircraftId, AircraftId]] = set()  # pairs that were ever apart: two aircraft
         self.fusions = 0
         # One identity heard from two places at once: id → its suspect twin's id.
-        self._twins: dict[str, str] = {}
-        self.identity_conflicts: list[tuple[float, str, str, float]] = []  # (time, id, twin, metres apart), to drain
+        self._twins: dict[AircraftId, AircraftId] = {}
+        # (time, id, twin, metres apart), to drain
+        self.identity_conflicts: list[tuple[float, AircraftId, AircraftId, float]] = []
         self.identity_conflicts_total = 0
         self.superseded = Counter()  # fused reports not used (the track's own source was live), by id
         # Rule 6's order of the tracks, lowest first, built when the table is full; ranks only rise
@@ -316,13 +326,13 @@ class TrackTable:
     def __iter__(self) -> Iterator[Track]:
         return iter(self._tracks.values())
 
-    def __contains__(self, aircraft_id: str) -> bool:
+    def __contains__(self, aircraft_id: AircraftId) -> bool:
         return aircraft_id in self._tracks
 
-    def track(self, aircraft_id: str) -> Track | None:
+    def track(self, aircraft_id: AircraftId) -> Track | None:
         return self._tracks.get(aircraft_id)
 
-    def track_id(self, aircraft_id: str) -> str:
+    def track_id(self, aircraft_id: AircraftId) -> AircraftId:
         """The id of the track that reports under `aircraft_id` go to."""
         return self._alias.get(aircraft_id, aircraft_id)
 
@@ -341,7 +351,7 @@ class TrackTable:
         velocity = None if obs.velocity is None else np.asarray(obs.velocity, dtype=float)
         # A squared norm is finite only when every component is (and not absurdly large).
         if position.shape != (3,) or not math.isfinite(position @ position) or not math.isfinite(obs.time):
-            self.rejects.add("non-finite or malformed report", obs.aircraft_id)
+            self.rejects.add("non-finite or malformed report", str(obs.aircraft_id))
             return False
         if velocity is not None and (velocity.shape != (3,) or not math.isfinite(velocity @ velocity)):
             velocity = None  # the position is still good
@@ -427,7 +437,7 @@ class TrackTable:
             return True
         if (run.reports >= SPLIT_MIN_REPORTS and run.span_s >= SPLIT_AFTER_S and track.fit_time >= run.first_time
                 and obs.time - track.fit_time <= MAX_GAP_S and track.aircraft_id not in self._twins
-                and not is_twin(track.aircraft_id)):
+                and not track.aircraft_id.twin):
             # Two means, each of about as many reports: the run's, and the track's own over the run
             # (a track begun on a jittered report claims more than that).
             n = run.reports
@@ -581,7 +591,7 @@ class TrackTable:
         track.run = Run(time, position, velocity, miss)
         return track.run
 
-    def prune(self, now: float) -> list[str]:
+    def prune(self, now: float) -> list[AircraftId]:
         """Drop tracks silent for more than drop_after_s; returns their ids."""
         stale = [a for a, t in self._tracks.items() if now - t.time > self.tracking.drop_after_s]
         self._forget(stale)
@@ -592,7 +602,7 @@ class TrackTable:
         if self._keep is not None:
             heapq.heappush(self._keep, (self._rank(track), next(self._keep_seq), track))
 
-    def _forget(self, ids: list[str]) -> None:
+    def _forget(self, ids: list[AircraftId]) -> None:
         for aircraft_id in ids:
             del self._tracks[aircraft_id]
         if ids:
@@ -705,7 +715,7 @@ class TrackTable:
     def _fuse(self, now: float) -> None:
         """Advance rule 5: note which candidate pairs are together, fuse those together long enough."""
         candidates = [t for t in self._tracks.values() if airspace.may_fuse(t.aircraft_class)]
-        together_now: dict[tuple[str, str], float] = {}  # pair → when the younger of the two began
+        together_now: dict[tuple[AircraftId, AircraftId], float] = {}  # pair → when the younger of the two began
         if len(candidates) >= 2:
             # Each candidate's state at `now`, extrapolated from its last update.
             x = np.array([t.kf.x for t in candidates])
@@ -733,7 +743,7 @@ class TrackTable:
             if pair in self._together_since and now - began >= self.identity.fuse_after_s:
                 self._merge(*pair)
 
-    def _merge(self, a: str, b: str) -> None:
+    def _merge(self, a: AircraftId, b: AircraftId) -> None:
         """Fold the track from the less precise source into the other."""
         kept, folded = sorted((self._tracks[a], self._tracks[b]),
                               key=lambda t: (airspace.SOURCE_PRIORITY.get(t.source, 9), t.aircraft_id))
@@ -752,7 +762,7 @@ class TrackTable:
                                [s * s for s in INITIAL_VELOCITY_SIGMA_MS])
         return KalmanState(np.concatenate([position, velocity]), pp, pv, list(self._velocity_r))
 
-    def _nearer_of_twins(self, track_id: str, time: float, position: np.ndarray) -> str:
+    def _nearer_of_twins(self, track_id: AircraftId, time: float, position: np.ndarray) -> AircraftId:
         """Of a track and its suspect twin, the one a report at `position` fits best."""
         candidates = [t for t in (track_id, self._twins[track_id]) if t in self._tracks]
         predicted = [self._tracks[t].kf.x[:3] + (time - self._tracks[t].time) * self._tracks[t].kf.x[3:]
@@ -761,7 +771,7 @@ class TrackTable:
 
     def _split(self, track: Track, obs: Observation, position: np.ndarray, velocity: np.ndarray | None) -> None:
         """Reports under `track`'s id from two places at once: its run becomes a suspect twin."""
-        twin = self._track_from_run(twin_id(track.aircraft_id), track, obs, position, velocity)
+        twin = self._track_from_run(track.aircraft_id.twin_of(), track, obs, position, velocity)
         self._add(twin)
         self._twins[track.aircraft_id] = twin.aircraft_id
         apart_m = float(np.linalg.norm(position - track.kf.x[:3]))
@@ -771,7 +781,7 @@ class TrackTable:
                     "tracked (%s and %s, suspect) and both are checked for conflicts", track.aircraft_id, apart_m,
                     track.aircraft_id, twin.aircraft_id)
 
-    def _track_from_run(self, track_id: str, track: Track, obs: Observation, position: np.ndarray,
+    def _track_from_run(self, track_id: AircraftId, track: Track, obs: Observation, position: np.ndarray,
                         velocity: np.ndarray | None) -> Track:
         """A new track at `position`, heard since its run began; its velocity from the run when the report has none."""
         run = track.run

@@ -73,7 +73,7 @@ class MetricsCollector:
                       [((r,), n) for r, n in sorted(d.rejects.counts.items())], ["reason"])
         yield gauge("aircraft_tracked", "Aircraft with a live track.", [((), len(d.tracks))])
         yield gauge("track_report_age_seconds", "Message time since each tracked aircraft's last report.",
-                    [((t.aircraft_id,), now - t.time) for t in sorted(d.tracks, key=lambda t: t.aircraft_id)],
+                    [((str(t.aircraft_id),), now - t.time) for t in sorted(d.tracks, key=lambda t: t.aircraft_id)],
                     ["aircraft"])
         yield counter("aircraft_seen_total", "Distinct aircraft tracked since the start.",
                       [((), d.ingest.aircraft_seen)])
@@ -181,7 +181,7 @@ def picture_json(picture) -> str:
         samples = np.round(prediction.samples_m[:, :, SAMPLE_STEP_S - 1::SAMPLE_STEP_S, :2], 0)
         for k, aircraft_id in enumerate(prediction.ids):
             aircraft.append({
-                "id": aircraft_id,
+                "id": str(aircraft_id),
                 "class": prediction.class_of[aircraft_id],
                 "predictor": prediction.predictor_of[aircraft_id],
                 "position": past[k, -1].tolist(),

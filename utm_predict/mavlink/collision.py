@@ -27,6 +27,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from utm_predict.alerts import AlertEvent
 from utm_predict.config import AlertLevel, CollisionOutput
+from utm_predict.core import AircraftId
 from utm_predict.mavlink.source import MessageSource, MultiLinkSource, _connect
 
 log = logging.getLogger(__name__)
@@ -36,18 +37,16 @@ SYSTEM_ID = 255
 COMPONENT_ID = mavlink.MAV_COMP_ID_ADSB
 
 
-def threat_of(aircraft_id: str) -> tuple[int, int] | None:
+def threat_of(aircraft_id: AircraftId) -> tuple[int, int] | None:
     """(MAV_COLLISION_SRC, id) of an aircraft id, or None when COLLISION cannot name it.
 
-    "A1B2C3" is an ICAO address (hex), "sys7" a MAVLink system id; the link ("sys7@2") and a
-    suspect twin ("A1B2C3~2") name the same address. A Remote ID ("rid:...") has no MAVLink
-    collision source.
+    ADS-B traffic by its ICAO address, a UAV on our link by its MAVLink system id (whatever
+    its link); a suspect twin names the same address. A Remote ID has no MAVLink collision source.
     """
-    base = aircraft_id.partition("@")[0].partition("~")[0]
-    if base.startswith("sys") and base[3:].isdigit():
-        return mavlink.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, int(base[3:])
-    if len(base) == 6 and all(c in "0123456789ABCDEF" for c in base):
-        return mavlink.MAV_COLLISION_SRC_ADSB, int(base, 16)
+    if aircraft_id.system_id is not None:
+        return mavlink.MAV_COLLISION_SRC_MAVLINK_GPS_GLOBAL_INT, aircraft_id.system_id
+    if aircraft_id.icao is not None:
+        return mavlink.MAV_COLLISION_SRC_ADSB, aircraft_id.icao
     return None
 
 

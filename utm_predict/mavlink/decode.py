@@ -20,6 +20,7 @@ parked, or reported on the ground.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter
 from typing import TYPE_CHECKING
@@ -28,7 +29,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from utm_predict import geo
-from utm_predict.core import AircraftClass, Observation, uav_id
+from utm_predict.core import MAX_ICAO_ADDRESS, AircraftClass, AircraftId, Observation
 from utm_predict.mavlink import remote_id
 from utm_predict.mavlink.fields import CDEG, CM_S, DEGE7, MAX_ALTITUDE_M, MAX_SPEED_MS, MIN_ALTITUDE_M, MM
 from utm_predict.rejects import Rejects
@@ -36,10 +37,15 @@ from utm_predict.rejects import Rejects
 if TYPE_CHECKING:
     from utm_predict.config import Config
 
-MAX_ICAO_ADDRESS = 0xFFFFFF
 MAX_WIND_MS = 100.0
 # No wind field (degrees, m/s) is sane beyond this; it bounds the arithmetic on it too.
 MAX_WIND_FIELD = 1000.0
+
+# Each id is built once, not per message: the ingest decodes tens of thousands a second. Bounded,
+# since a flood can invent addresses without end.
+ID_CACHE_SIZE = 4096
+_adsb_id = functools.lru_cache(maxsize=ID_CACHE_SIZE)(AircraftId.adsb)
+_own_uav_id = functools.lru_cache(maxsize=ID_CACHE_SIZE)(AircraftId.own_uav)
 
 EMITTER_CLASSES = {
     mavlink.ADSB_EMITTER_TYPE_LIGHT: AircraftClass.LIGHT,
@@ -92,8 +98,8 @@ class Decoder:
         # (UAV id, component id) → what that autopilot last said: (time heard, armed), and landed.
         # Keyed by link and component too, so no other sender's word is taken for the one that
         # reports the position.
-        self._armed: dict[tuple[str, int], tuple[float, bool]] = {}
-        self._landed: dict[tuple[str, int], bool] = {}
+        self._armed: dict[tuple[AircraftId, int], tuple[float, bool]] = {}
+        self._landed: dict[tuple[AircraftId, int], bool] = {}
 
     @classmethod
     def from_config(cls, cfg: "Config", rejects: Rejects) -> "Decoder":
@@ -160,15 +166,15 @@ class Decoder:
             # Not an address anyone is assigned: every such transmitter would merge into one track.
             self.rejects.add("adsb_icao_zero", "ICAO address 0 identifies no aircraft")
             return None
-        aircraft_id = f"{icao:06X}"
+        aircraft_id = _adsb_id(icao)
         if msg.tslc > self.max_report_age_s:
             self.rejects.add("adsb_report_too_old", f"{aircraft_id} last heard {msg.tslc} s before the report")
             return None
         if not flags & mavlink.ADSB_FLAGS_VALID_COORDS:
-            self.rejects.add("adsb_coords_not_valid", aircraft_id)
+            self.rejects.add("adsb_coords_not_valid", str(aircraft_id))
             return None
         if not flags & mavlink.ADSB_FLAGS_VALID_ALTITUDE:
-            self.rejects.add("adsb_altitude_not_valid", aircraft_id)
+            self.rejects.add("adsb_altitude_not_valid", str(aircraft_id))
             return None
         velocity = None
         # A horizontal speed without a course has no direction. VALID_VELOCITY
@@ -190,7 +196,7 @@ class Decoder:
     def _global_position_int(self, msg, time: float, link: int) -> Observation | None:
         # GLOBAL_POSITION_INT velocity is NED: north vx, east vy, down vz.
         velocity = (msg.vy * CM_S, msg.vx * CM_S, -msg.vz * CM_S)
-        aircraft_id = uav_id(msg.get_srcSystem(), link)
+        aircraft_id = _own_uav_id(msg.get_srcSystem(), link)
         autopilot = (aircraft_id, msg.get_srcComponent())
         heard = self._armed.get(autopilot)
         # Unknown (None) when its autopilot has sent no HEARTBEAT, or none lately.
@@ -207,7 +213,7 @@ class Decoder:
         if report is None:
             return None  # a basic id, or a location rejected and counted
         # Every Remote ID aircraft is a UAS, whatever its UA type.
-        return self._observation(f"rid:{report.uas_id}", time, report.lat_deg, report.lon_deg, report.alt_msl_m,
+        return self._observation(report.aircraft_id, time, report.lat_deg, report.lon_deg, report.alt_msl_m,
                                  report.velocity_enu_ms, "remote_id", AircraftClass.UAV, "",
                                  report.on_ground is True,
                                  math.nan if report.height_m is None else report.height_m,
@@ -217,18 +223,18 @@ class Decoder:
         # Ground stations, ADS-B receivers and companions send heartbeats too; only an autopilot's is the vehicle's.
         if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
             return
-        self._armed[(uav_id(msg.get_srcSystem(), link), msg.get_srcComponent())] = (
+        self._armed[(_own_uav_id(msg.get_srcSystem(), link), msg.get_srcComponent())] = (
             time, bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED))
 
     def _extended_sys_state(self, msg, link: int) -> None:
-        autopilot = (uav_id(msg.get_srcSystem(), link), msg.get_srcComponent())
+        autopilot = (_own_uav_id(msg.get_srcSystem(), link), msg.get_srcComponent())
         landed = LANDED_STATES.get(msg.landed_state)
         if landed is None:
             self._landed.pop(autopilot, None)  # undefined: as if it sent none
         else:
             self._landed[autopilot] = landed
 
-    def _observation(self, aircraft_id: str, time: float, lat: float, lon: float, alt_m: float,
+    def _observation(self, aircraft_id: AircraftId, time: float, lat: float, lon: float, alt_m: float,
                      velocity: tuple[float, float, float] | None, source: str, aircraft_class: AircraftClass,
                      callsign: str, reported_on_ground: bool = False,
                      height_above_takeoff_m: float = math.nan, horizontal_accuracy_m: float = math.nan,
@@ -246,7 +252,7 @@ class Decoder:
             return None
         if lat == 0.0 and lon == 0.0:
             # What a GPS without a fix reports; no aircraft of ours is there.
-            self.rejects.add("null_island", aircraft_id)
+            self.rejects.add("null_island", str(aircraft_id))
             return None
         if not MIN_ALTITUDE_M <= alt_m <= MAX_ALTITUDE_M:
             self.rejects.add("altitude_out_of_range", f"{aircraft_id}: {alt_m:.1f} m MSL")

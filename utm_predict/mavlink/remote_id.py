@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from utm_predict.core import AircraftId
 from utm_predict.mavlink.fields import CDEG, CM_S, DEGE7, MAX_ALTITUDE_M, MIN_ALTITUDE_M
 from utm_predict.rejects import Rejects
 
@@ -78,7 +79,8 @@ HEIGHT_REFERENCES = (mavlink.MAV_ODID_HEIGHT_REF_OVER_TAKEOFF, mavlink.MAV_ODID_
 class RemoteIdReport:
     """One Remote ID location with its transmitter's identity, in SI units.
 
-    uas_id, id_type: the identity from the basic id (text form above; id_type a MAV_ODID_ID_TYPE).
+    aircraft_id, id_type: the identity from the basic id (its UAS id in the text form above; id_type a
+                     MAV_ODID_ID_TYPE).
     ua_type:         MAV_ODID_UA_TYPE as sent (0, NONE, for values this dialect does not know).
     lat_deg, lon_deg: WGS84 degrees.
     alt_msl_m:       metres above mean sea level; altitude_source "barometric" or "geodetic".
@@ -89,7 +91,7 @@ class RemoteIdReport:
     horizontal_accuracy_m: the declared 95 % horizontal accuracy, NaN when unknown.
     """
 
-    uas_id: str
+    aircraft_id: AircraftId
     id_type: int
     ua_type: int
     lat_deg: float
@@ -108,7 +110,7 @@ class RemoteIdReport:
 
 @dataclass(slots=True)
 class _Transmitter:
-    ids: dict[int, str]
+    ids: dict[int, AircraftId]  # by id type
     ua_type: int
 
 
@@ -159,7 +161,9 @@ class RemoteIdDecoder:
                 self._transmitters.popitem(last=False)
             entry = self._transmitters[key] = _Transmitter({}, ua_type)
         self._transmitters.move_to_end(key)
-        entry.ids[msg.id_type] = uas_id
+        known = entry.ids.get(msg.id_type)
+        if known is None or known.uas_id != uas_id:  # a basic id comes as often as a location: build it once
+            entry.ids[msg.id_type] = AircraftId.remote_id(uas_id)
         entry.ua_type = ua_type
 
     def _uas_id(self, id_type: int, raw: bytes, key: tuple) -> str | None:
@@ -202,7 +206,7 @@ class RemoteIdDecoder:
         reference = msg.height_reference if height is not None and msg.height_reference in HEIGHT_REFERENCES else None
         alt_msl_m, altitude_source = self._altitude(msg)
         return RemoteIdReport(
-            uas_id=entry.ids[id_type],
+            aircraft_id=entry.ids[id_type],
             id_type=id_type,
             ua_type=entry.ua_type,
             lat_deg=msg.latitude * DEGE7,

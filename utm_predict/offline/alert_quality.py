@@ -2,7 +2,9 @@
 
 The truth is the recorded tlog itself: every report is decoded by the
 daemon's own decoder into its ENU frame and kept once per aircraft per whole
-second (the last report of that second). At each second, every pair of
+second (the last report of that second). Aircraft are named by their ids'
+text, as the alerts file names them: an alert is matched to the truth by
+the names an operator reads, with nothing read back into an id. At each second, every pair of
 aircraft present is compared; a pair inside both minima of its class pair is
 losing separation, and consecutive such seconds of one pair are one loss of
 separation episode. Who is on the ground, which pairs can never conflict,
@@ -52,7 +54,7 @@ from utm_predict.mavlink.source import TlogSource, open_source
 from utm_predict.offline.trajair_tlog import converted
 from utm_predict.predict.registry import load_predictor
 from utm_predict.rejects import Rejects
-from utm_predict.tracking import PAIR_START_GRACE_S
+from utm_predict.tracking import PAIR_START_GRACE_S, configured_alias
 
 FALSE_ALERT_MARGIN = 1.5
 # Pair-seconds compared in one vectorised block: bounds memory on long, busy logs.
@@ -172,7 +174,7 @@ class AlertScore:
 class Truth:
     """The truth tlog once per aircraft per whole second, rows sorted by (second, aircraft)."""
 
-    ids: list[str]  # sorted, so aircraft index order is id order
+    ids: list[str]  # the ids' text, sorted (as the ids sort), so aircraft index order is id order
     index: dict[str, int]
     second: np.ndarray  # (N,) int64
     aircraft: np.ndarray  # (N,) int64 index into ids
@@ -229,7 +231,7 @@ def read_truth(cfg: Config, tlog_path: str | Path) -> Truth:
     """The positions recorded in `tlog_path`, once per aircraft per second, in `cfg`'s frame."""
     rejects = Rejects()
     decoder = Decoder.from_config(cfg, rejects)
-    folded_into = {folded: kept for kept, folded in cfg.identity.same_aircraft}
+    folded_into = configured_alias(cfg.identity)
     names, seconds, positions, velocities, reported, heights_above_takeoff = [], [], [], [], [], []
     reported_parked, reported_armed = [], []
     class_of, source_of = {}, {}
@@ -238,8 +240,9 @@ def read_truth(cfg: Config, tlog_path: str | Path) -> Truth:
             obs = decoder.decode(msg, time)
             if obs is None:
                 continue
-            name = folded_into.get(obs.aircraft_id, obs.aircraft_id)
-            if name == obs.aircraft_id:
+            aircraft_id = folded_into.get(obs.aircraft_id, obs.aircraft_id)
+            name = str(aircraft_id)
+            if aircraft_id == obs.aircraft_id:
                 class_of[name], source_of[name] = obs.aircraft_class, obs.source
             names.append(name)
             seconds.append(math.floor(obs.time))

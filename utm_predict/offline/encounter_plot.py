@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from utm_predict.config import Config
+from utm_predict.core import AircraftId
 from utm_predict.daemon import Daemon
 from utm_predict.mavlink.source import open_source
 from utm_predict.predict.registry import load_predictor
@@ -25,7 +26,7 @@ from utm_predict.predict.registry import load_predictor
 
 @dataclass
 class _Encounter:
-    pair: tuple[str, str]
+    pair: tuple[AircraftId, AircraftId]
     times: list[float] = field(default_factory=list)
     positions: list[np.ndarray] = field(default_factory=list)  # (2, 3) ENU m per cycle with both
     samples: list[np.ndarray] = field(default_factory=list)  # (2, S, 120, 3) per cycle with both
@@ -50,7 +51,7 @@ class _Encounter:
 
 EVENT_COLOURS = {"raised": "red", "updated": "orange", "loss": "darkred"}  # cleared: grey
 
-def record(cfg: Config, tlog: str | Path, pair: tuple[str, str]) -> _Encounter:
+def record(cfg: Config, tlog: str | Path, pair: tuple[AircraftId, AircraftId]) -> _Encounter:
     if not Path(tlog).is_file():
         raise FileNotFoundError(f"tlog not found: {tlog}")
     encounter = _Encounter(tuple(sorted(pair)))
@@ -65,7 +66,8 @@ def record(cfg: Config, tlog: str | Path, pair: tuple[str, str]) -> _Encounter:
     return encounter
 
 
-def plot(cfg: Config, tlog: str | Path, pair: tuple[str, str], out: str | Path, at: float | None = None) -> str:
+def plot(cfg: Config, tlog: str | Path, pair: tuple[AircraftId, AircraftId], out: str | Path,
+         at: float | None = None) -> str:
     """Draw the encounter to `out`; returns a line saying which cycle's samples are drawn."""
     import matplotlib.pyplot as plt
 
@@ -75,7 +77,7 @@ def plot(cfg: Config, tlog: str | Path, pair: tuple[str, str], out: str | Path, 
     return f"{out}: {line}"
 
 
-def draw(cfg: Config, tlog: str | Path, pair: tuple[str, str], at: float | None = None):
+def draw(cfg: Config, tlog: str | Path, pair: tuple[AircraftId, AircraftId], at: float | None = None):
     """The encounter's figure (plan view, horizontal and vertical separation) and a line saying what it shows."""
     import matplotlib
 
@@ -107,7 +109,7 @@ def draw(cfg: Config, tlog: str | Path, pair: tuple[str, str], at: float | None 
     colours = ("tab:blue", "tab:orange")
     samples = e.samples[chosen]  # (2, S, 120, 3)
     for k, aircraft in enumerate(e.pair):
-        plan.plot(positions[:, k, 0], positions[:, k, 1], color=colours[k], lw=1.5, label=aircraft)
+        plan.plot(positions[:, k, 0], positions[:, k, 1], color=colours[k], lw=1.5, label=str(aircraft))
         for sample in samples[k]:
             plan.scatter(sample[::5, 0], sample[::5, 1], s=4, color=colours[k],
                          alpha=np.linspace(0.8, 0.1, len(sample[::5])))

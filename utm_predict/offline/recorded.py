@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from utm_predict import geo
 from utm_predict.config import Config
-from utm_predict.core import AircraftClass
+from utm_predict.core import AircraftClass, AircraftId
 from utm_predict.ingest import Ingest
 from utm_predict.mavlink.source import open_source
 from utm_predict.offline.trajair import Windows, windows_from_rows
@@ -80,7 +80,7 @@ class _RowBuilder:
         self.tracks = self.ingest.tracks
         self.frame_map = geo.FrameMap.between(self.ingest.site.local_frame(), self.ingest.site.runway_frame())
         self.classes = classes
-        self.codes: dict[str, int] = {}
+        self.codes: dict[AircraftId, int] = {}
         self.parts: list[np.ndarray] = []
         self.group = 0
         self.group_day: int | None = None
@@ -132,11 +132,11 @@ class _RowBuilder:
         self.parts.append(part)
         self.seconds += 1
 
-    def _code(self, aircraft_id: str) -> int:
+    def _code(self, aircraft_id: AircraftId) -> int:
         code = self.codes.get(aircraft_id)
         if code is None:
-            is_icao = len(aircraft_id) == 6 and all(c in "0123456789ABCDEF" for c in aircraft_id)
-            code = int(aircraft_id, 16) if is_icao else ICAO_CODES + len(self.codes)
+            is_icao = aircraft_id.icao is not None and not aircraft_id.twin  # a twin is another aircraft
+            code = aircraft_id.icao if is_icao else ICAO_CODES + len(self.codes)
             self.codes[aircraft_id] = code
         return code
 
