@@ -131,9 +131,10 @@ def check(obs, decoder: Decoder, msg, rejects_before: int, msg_time: float) -> N
         if msg.get_type() in POSITION_TYPES:
             assert decoder.rejects.total == rejects_before + 1
         return
-    assert ID.fullmatch(obs.aircraft_id) and obs.source in ("adsb", "own_uav", "remote_id")
+    assert ID.fullmatch(str(obs.aircraft_id)) and obs.source in ("adsb", "own_uav", "remote_id")
+    assert obs.aircraft_id.source == obs.source and not obs.aircraft_id.twin
     if obs.source == "adsb":
-        assert 0 < int(obs.aircraft_id, 16) <= 0xFFFFFF
+        assert 0 < obs.aircraft_id.icao <= 0xFFFFFF
         # Placed at the time the receiver last heard it: at most 255 s (tslc) before the message.
         assert 0 <= msg_time - obs.time <= 255
     assert math.isfinite(obs.time)

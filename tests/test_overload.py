@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from utm_predict import config, geo
+from utm_predict.core import AircraftId
 from utm_predict.daemon import Daemon
 from utm_predict.web import render_metrics as render
 from utm_predict.predict.cv import ConstantVelocityPredictor
@@ -22,7 +23,7 @@ def test_a_full_track_table_keeps_confirmed_airborne_aircraft_whatever_their_dis
         daemon.handle(T0 + k, adsb(frame, 0xA00003, 100.0, 0.0, speed_ms=0.0, alt_m=0.0))
     # A new aircraft near the reference takes the parked one's place, not a far one's.
     daemon.handle(T0 + 4.5, adsb(frame, 0xA00004, 500.0, 0.0))
-    assert sorted(t.aircraft_id for t in daemon.tracks) == ["A00001", "A00002", "A00004"]
+    assert sorted(str(t.aircraft_id) for t in daemon.tracks) == ["A00001", "A00002", "A00004"]
     assert daemon.rejects.counts["track table full: lower-priority track dropped"] == 1
     # A parked newcomer outranks nothing left; once A00004 is confirmed, no newcomer gets in.
     daemon.handle(T0 + 4.6, adsb(frame, 0xA00005, 0.0, 0.0, speed_ms=0.0, alt_m=0.0))
@@ -31,7 +32,7 @@ def test_a_full_track_table_keeps_confirmed_airborne_aircraft_whatever_their_dis
             daemon.handle(T0 + k, adsb(frame, icao, east + 50.0 * k, north))
     assert daemon.rejects.total == 2  # every report of the tracked aircraft was taken
     daemon.handle(T0 + 8.5, adsb(frame, 0xA00006, 300.0, 0.0))
-    assert sorted(t.aircraft_id for t in daemon.tracks) == ["A00001", "A00002", "A00004"]
+    assert sorted(str(t.aircraft_id) for t in daemon.tracks) == ["A00001", "A00002", "A00004"]
     assert daemon.rejects.counts["track table full"] == 2
     assert daemon.rejects.counts["track table full: lower-priority track dropped"] == 1
     assert sum("track table full" in r.getMessage() for r in caplog.records) == 2  # one line per reason
@@ -58,7 +59,7 @@ def test_a_live_daemon_whose_cycles_overrun_skips_to_the_clock_and_still_alerts(
     stats = daemon.cycle_stats
     assert stats.overruns >= stats.count - 1 > 0  # all but the first, which had one aircraft and nothing to do
     assert stats.skipped > 0 and stats.count < 25  # not one cycle per second of reports, let alone per 0.1 ms
-    assert daemon.tracks.track("A1B2C3").time == T0 + 24  # every report reached its track
+    assert daemon.tracks.track(AircraftId.adsb(0xA1B2C3)).time == T0 + 24  # every report reached its track
     assert raised_at is not None and raised_at < 21.5
     assert "cycle overruns" in daemon.status_line(1.0)
     metrics = render(daemon)

@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from utm_predict import config, geo
 from utm_predict.alerts import AlertEvent
 from utm_predict.config import Link
+from utm_predict.core import AircraftId
 from utm_predict.mavlink.collision import CollisionSink
 from utm_predict.mavlink.signing import link_signing, signing_timestamp
 from utm_predict.mavlink.source import MultiLinkSource
@@ -109,8 +110,9 @@ def test_a_signed_link_takes_only_packets_signed_with_its_key_and_signs_its_coll
         # COLLISION back on the link carries the link's signature.
         sink = CollisionSink(config.load().alert_levels, source.links[0], close_link=False,
                              signing=source.links[0].signing)
-        sink.emit(AlertEvent(0.0, "raised", "caution", ("A00001", "A00002"), 0.5, 30.0, 25.0, 400.0, 50.0,
-                             "cv", False, "abc", ("light", "light")))
+        pair = (AircraftId.adsb(0xA00001), AircraftId.adsb(0xA00002))
+        sink.emit(AlertEvent(0.0, "raised", "caution", pair, 0.5, 30.0, 25.0, 400.0, 50.0, "cv", False, "abc",
+                             ("light", "light")))
         checker = mavlink.MAVLink(None)
         checker.signing.secret_key = KEY  # and no unsigned packet allowed
         data, _ = sender.recvfrom(4096)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from utm_predict import geo
+from utm_predict.core import AircraftId
 from utm_predict.offline.trajair import read_rows
 from utm_predict.mavlink import Decoder, open_source
 from utm_predict.offline.trajair_tlog import convert
@@ -41,7 +42,7 @@ def test_positions_match_the_runway_frame_truth(tmp_path):
     assert times == sorted(times)
 
     rows = read_rows(FIXTURE, "7days1", "test")
-    truth = {(f"{int(r[2]):06X}", T0 + r[1]): r[3:6] for r in rows}
+    truth = {(AircraftId.adsb(int(r[2])), T0 + r[1]): r[3:6] for r in rows}
     assert set(truth) == {(o.aircraft_id, o.time) for o in observations}
     got = np.array([to_runway_km(o.position) for o in observations])
     want = np.array([truth[o.aircraft_id, o.time] for o in observations])
@@ -51,7 +52,7 @@ def test_positions_match_the_runway_frame_truth(tmp_path):
 def test_velocity_is_the_central_difference(tmp_path):
     convert(FIXTURE, "7days1", "test", tmp_path / "a.tlog")
     observations, _ = decode_all(tmp_path / "a.tlog")
-    track = [o for o in observations if o.aircraft_id == "A18148"]
+    track = [o for o in observations if str(o.aircraft_id) == "A18148"]
     positions = np.array([o.position for o in track])
     central = (positions[2:] - positions[:-2]) / 2.0
     velocities = np.array([o.velocity for o in track[1:-1]])
@@ -75,7 +76,7 @@ def test_missing_altitude_is_written_without_its_flag(tmp_path):
     assert len(observations) == 141
     # Its neighbours still have a velocity, from their other side.
     missing_time = T0 + rows[10, 0]
-    neighbours = [o for o in observations if o.aircraft_id == "A384F6" and abs(o.time - missing_time) == 1]
+    neighbours = [o for o in observations if str(o.aircraft_id) == "A384F6" and abs(o.time - missing_time) == 1]
     assert len(neighbours) == 2 and all(o.velocity is not None for o in neighbours)
 
 
@@ -120,7 +121,7 @@ def closest_airborne_approach(path):
                 vertical = float(abs(a.position[2] - b.position[2]))
                 airborne = min(a.position[2], b.position[2]) > 150.0  # well above the 380 m field
                 if airborne and horizontal < 609.6 and vertical < 76.2 and (best is None or horizontal < best[0]):
-                    best = (horizontal, vertical, t, {a.aircraft_id, b.aircraft_id})
+                    best = (horizontal, vertical, t, {str(a.aircraft_id), str(b.aircraft_id)})
     return best
 
 
