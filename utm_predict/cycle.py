@@ -19,6 +19,7 @@ from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.alerts import AlertEvent, AlertManager, Sink
 from utm_predict.config import Config
 from utm_predict.conflict import Conflict, ConflictDetector
+from utm_predict.core import AircraftId
 from utm_predict.predict.base import PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
 from utm_predict.predict.domain import GuardedPredictor
@@ -60,14 +61,14 @@ def scenes(now_km: np.ndarray) -> np.ndarray:
 class CyclePrediction:
     """One cycle's aircraft and their predicted futures: what conflict detection reads."""
 
-    ids: list[str]
+    ids: list[AircraftId]  # sorted
     positions_m: np.ndarray  # (N, 3) ENU now
     past_m: np.ndarray  # (N, 11, 3) ENU, the last 11 s of each track at 1 Hz
     samples_m: np.ndarray  # (N, S, 120, 3) ENU at t+1 … t+120 s
     airspace: AirspaceState  # who is on the ground, who is manned
     pending: np.ndarray  # (P, 2) index pairs that may be one aircraft: never compared
-    predictor_of: dict[str, str]  # aircraft → the predictor that produced its samples
-    class_of: dict[str, str]  # aircraft → its class
+    predictor_of: dict[AircraftId, str]  # aircraft → the predictor that produced its samples
+    class_of: dict[AircraftId, str]  # aircraft → its class
 
 
 @dataclass(frozen=True, kw_only=True)

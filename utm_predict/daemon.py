@@ -94,7 +94,7 @@ class Daemon:
     def _report_identity_conflicts(self) -> None:
         """Each new identity-conflict episode to the alert sinks (the tracker logged it)."""
         for time, aircraft_id, twin_id, apart_m in self.tracks.identity_conflicts:
-            self.cycle.notice({"time": time, "event": "identity_conflict", "aircraft": [aircraft_id, twin_id],
+            self.cycle.notice({"time": time, "event": "identity_conflict", "aircraft": [str(aircraft_id), str(twin_id)],
                                "apart_m": round(apart_m, 1)})
         self.tracks.identity_conflicts.clear()
 

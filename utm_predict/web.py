@@ -187,7 +187,7 @@ def picture_json(picture) -> str:
         samples = np.round(prediction.samples_m[:, :, SAMPLE_STEP_S - 1::SAMPLE_STEP_S, :2], 0)
         for k, aircraft_id in enumerate(prediction.ids):
             aircraft.append({
-                "id": aircraft_id,
+                "id": str(aircraft_id),
                 "class": prediction.class_of[aircraft_id],
                 "predictor": prediction.predictor_of[aircraft_id],
                 "position": past[k, -1].tolist(),
