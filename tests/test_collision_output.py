@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -139,14 +137,11 @@ def test_replay_sends_collision_for_every_alert_event(tmp_path: Path, free_port)
 
 
 @pytest.mark.slow
-def test_live_daemon_sends_collision_back_on_its_input_link(tmp_path: Path, free_port) -> None:
+def test_live_daemon_sends_collision_back_on_its_input_link(tmp_path: Path, free_port, live_daemon) -> None:
     frame = geo.LocalFrame(CFG.reference.lat, CFG.reference.lon, CFG.reference.elevation_m)
     port = free_port()
-    daemon = subprocess.Popen(
-        [sys.executable, "-m", "utm_predict.cli", "run", "--connect", f"udpin:127.0.0.1:{port}",
-         "--alerts", str(tmp_path / "alerts.jsonl"), "--set", "predictor=cv",
-         "--set", "collision_output.enabled=true"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    daemon = live_daemon("--connect", f"udpin:127.0.0.1:{port}", "--alerts", str(tmp_path / "alerts.jsonl"),
+                         "--set", "predictor=cv", "--set", "collision_output.enabled=true")
     link = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
     received = []
     try:
@@ -164,8 +159,7 @@ def test_live_daemon_sends_collision_back_on_its_input_link(tmp_path: Path, free
             if elapsed > 25:  # they have passed: start the encounter again
                 start = None
     finally:
-        daemon.send_signal(signal.SIGINT)
-        _, err = daemon.communicate(timeout=30)
+        err = daemon.stop()
         link.close()
     assert daemon.returncode == 0, err
     assert received, f"no COLLISION message came back\n{err}"

@@ -13,7 +13,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import os
 import re
 import signal
 import socket
@@ -256,25 +255,14 @@ class _Sender:
 
 
 @pytest.mark.slow
-def test_hostile_fields_live_over_udp(tmp_path: Path, free_port) -> None:
+def test_hostile_fields_live_over_udp(tmp_path: Path, free_port, live_daemon) -> None:
     port, metrics_port = free_port(), free_port(socket.SOCK_STREAM)
     alerts = tmp_path / "alerts.jsonl"
-    daemon = subprocess.Popen(
-        [sys.executable, "-m", "utm_predict.cli", "run", "--connect", f"udpin:127.0.0.1:{port}", "--set",
-         "predictor=cv", "--alerts", str(alerts), "--metrics-port", str(metrics_port)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    log: list[str] = []
-
-    def read_log() -> None:
-        for line in daemon.stderr:
-            log.append(line)
-
-    reader = threading.Thread(target=read_log, daemon=True)
-    reader.start()
+    daemon = live_daemon("--connect", f"udpin:127.0.0.1:{port}", "--set", "predictor=cv", "--alerts", str(alerts),
+                         "--metrics-port", str(metrics_port))
     stop_pair = threading.Event()
     sender = None
     try:
-        _wait_for(lambda: any("listening on" in line for line in log), "listening", daemon)
         sender = _Sender(port)
 
         def fly_pair() -> None:
@@ -299,20 +287,14 @@ def test_hostile_fields_live_over_udp(tmp_path: Path, free_port) -> None:
         send_into_the_running_daemon()
         with sender.lock:
             sent = sender.sent
-        _wait_for(lambda: _messages_handled(metrics_port) >= sent, f"{sent} messages handled", daemon)
-        _wait_for(lambda: _pair_raises(alerts), "alert for the pair", daemon)
-        assert daemon.poll() is None
+        _wait_for(lambda: _messages_handled(metrics_port) >= sent, f"{sent} messages handled", daemon.process)
+        _wait_for(lambda: _pair_raises(alerts), "alert for the pair", daemon.process)
+        assert daemon.process.poll() is None
     finally:
         stop_pair.set()
-        daemon.send_signal(signal.SIGTERM)
-        try:
-            daemon.wait(timeout=30)
-        finally:
-            daemon.kill()
-            reader.join(timeout=10)
-            if sender is not None:
-                sender.socket.close()
-    output = "".join(log)
+        output = daemon.stop(signal.SIGTERM)
+        if sender is not None:
+            sender.socket.close()
     assert daemon.returncode == 0, output[-5000:]
     _check_counted(*_summary(output), output)
     (raised,) = _pair_raises(alerts)
