@@ -41,8 +41,8 @@ class BruteForceDetector(ConflictDetector):
         n = len(losing)
         # First second of loss of every sample pair, inf where it never loses separation.
         first_second = np.where(lost, los.argmax(axis=-1) + 1, np.inf).reshape(n, lost.shape[1] * lost.shape[2])
-        first_loss = [(0.0,) * first_second.shape[1] if now_lost else tuple(np.sort(row[np.isfinite(row)]).tolist())
-                      for row, now_lost in zip(first_second, current.tolist())]
+        first_loss = np.sort(first_second, axis=1)
+        first_loss[current] = 0.0
         if n == 0:
             nothing = np.zeros(0)
             return losing, first_loss, nothing, nothing, current

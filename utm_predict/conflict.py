@@ -132,8 +132,9 @@ class ConflictDetector:
             losing, first_loss, min_h, min_v, current = self._narrow(now, chunked, boxes, i, j, h_sep, v_sep)
             uas = (self._uas_marker.minima(state, i[losing], j[losing])[0] == 2.0).tolist()
             for n, k in enumerate(losing):
-                conflicts.append(Conflict(tuple(sorted((ids[i[k]], ids[j[k]]))), first_loss[n], s * s,
-                                          float(min_h[n]), float(min_v[n]), bool(current[n]), uas[n]))
+                row = first_loss[n]
+                conflicts.append(Conflict(tuple(sorted((ids[i[k]], ids[j[k]]))), tuple(row[np.isfinite(row)].tolist()),
+                                          s * s, float(min_h[n]), float(min_v[n]), bool(current[n]), uas[n]))
         conflicts.sort(key=lambda c: c.aircraft)
         self.last_narrow_s = time.perf_counter() - started
         return conflicts
@@ -168,8 +169,10 @@ class ConflictDetector:
         return i[keep][order], j[keep][order]
 
     def _narrow(self, now, chunked, boxes, i, j, h_sep, v_sep):
-        """The pairs (i, j) that lose separation: their indices, each one's sorted first-loss
-        seconds, distances at the closest approach and whether separation is lost now.
+        """The pairs (i, j) that lose separation: their indices (L,); the first-loss second of
+        each of their sample pairs (L, S·S), sorted along each row, inf for a sample pair that
+        never loses it and all 0.0 for a pair that has lost it now; the distances at the closest
+        approach (L,) and (L,); and whether separation is lost now (L,).
 
         Pruned in three steps, each exact: (1) per pair and CHUNK_S-second chunk, the boxes of
         all of each aircraft's samples; (2) within the chunks whose boxes come within the
@@ -216,9 +219,8 @@ class ConflictDetector:
             item_order[part] = (ka * s + kb) * seconds + c * CHUNK_S + second
 
         losing = np.flatnonzero(current | np.isfinite(first).any(axis=1))
-        current, first = current[losing], first[losing]
-        first_loss = [(0.0,) * (s * s) if now_lost else tuple(np.sort(row[np.isfinite(row)]).tolist())
-                      for row, now_lost in zip(first, current.tolist())]
+        current, first_loss = current[losing], np.sort(first[losing], axis=1)
+        first_loss[current] = 0.0
         if len(losing) == 0:
             nothing = np.zeros(0)
             return losing, first_loss, nothing, nothing, current
