@@ -23,12 +23,16 @@ near each other, which is what the narrow phase has to carry.
 Prints cycle time p50/p99 after the first 11 s (the history the model needs),
 the median time of each stage (prediction with tracking's snapshot, broad
 phase, narrow phase, alerts), candidate pairs and the process's resident
-memory; it does not pass or fail. Targets: spread, p99 under 250 ms at
+memory; it does not pass or fail. Then the narrow phase against its limit:
+the (pair, sample pair, second) distances it computed per cycle, and its time
+over that of a compiled brute force (every sample pair at every second of
+the same candidate pairs, no pruning) run on the same cycle. Targets: spread, p99 under 250 ms at
 N = 1000; dense, p99 under 1 s at N = 500 and 2 s at N = 1000 (GMR-net),
 150 ms at N = 1000 (cv); under 1 GiB.
 
     python benchmarks/scale.py [--data ../shared/data/trajair] [--sizes 10,100,500,1000] [--predictor gmrnet]
     python benchmarks/scale.py --dense [--sizes 100,250,500,1000] [--uas-share 0.3] [--predictor cv]
+    python benchmarks/scale.py ... --narrow numpy   (the NumPy narrow phase instead of the compiled one)
 
 `tracking.max_aircraft` is lifted to the largest N, so every aircraft is tracked.
 """
@@ -41,6 +45,7 @@ import sys
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from utm_predict import config
@@ -71,6 +76,63 @@ class TiledAirfields:
         local = PastBatch(batch.positions - offset[:, None], batch.wind, batch.scene)
         samples, used = self.guarded.predict(local, complete, classes, n_samples, rng)
         return samples + offset[:, None, None], used
+
+
+@numba.njit(cache=True)
+def brute_force_narrow(chunked, i, j, h_sep2, v_sep2, steps):
+    """The narrow phase's results without pruning: each sample pair's first second of loss
+    (P, S·S), the smallest severity and the squared distances there (P,), from every sample
+    pair at every second of every pair."""
+    p, s, chunk_s = len(i), chunked.shape[1], chunked.shape[3]
+    first = np.full((p, s * s), np.inf)
+    best, best_h2, best_v2 = np.full(p, np.inf), np.full(p, np.inf), np.full(p, np.inf)
+    for q in range(p):
+        a, b, h2_sep, v2_sep = i[q], j[q], h_sep2[q], v_sep2[q]
+        for sa in range(s):
+            for sb in range(s):
+                lost = False
+                for t in range(steps):
+                    c, k = t // chunk_s, t % chunk_s
+                    dx = chunked[a, sa, c, k, 0] - chunked[b, sb, c, k, 0]
+                    dy = chunked[a, sa, c, k, 1] - chunked[b, sb, c, k, 1]
+                    dz = chunked[a, sa, c, k, 2] - chunked[b, sb, c, k, 2]
+                    h2, v2 = dx * dx + dy * dy, dz * dz
+                    if not lost and h2 < h2_sep and v2 < v2_sep:
+                        first[q, sa * s + sb] = t + 1.0
+                        lost = True
+                    severity_h, severity_v = h2 / h2_sep, v2 / v2_sep
+                    if severity_h < best[q] and severity_v < best[q]:
+                        best[q] = max(severity_h, severity_v)
+                        best_h2[q], best_v2[q] = h2, v2
+    return first, best, best_h2, best_v2
+
+
+class RecordedNarrowPhase:
+    """The detector's narrow phase, keeping each call's pairs so the brute force can be run on them."""
+
+    def __init__(self, detector) -> None:
+        self.narrow, self.steps = detector._narrow, detector.lookahead_steps
+        self.calls: list[tuple] = []
+        self.seconds = 0.0  # in the detector's narrow phase proper, without building its conflicts
+        detector._narrow = self
+
+    def __call__(self, now, chunked, boxes, i, j, h_sep, v_sep):
+        self.calls.append((chunked, i, j, h_sep**2, v_sep**2))
+        started = time.perf_counter()
+        result = self.narrow(now, chunked, boxes, i, j, h_sep, v_sep)
+        self.seconds += time.perf_counter() - started
+        return result
+
+    def brute_force(self) -> tuple[float, int]:
+        """Seconds of the brute force over the recorded calls, and its distance checks; clears them
+        and the narrow phase's seconds."""
+        started, checks = time.perf_counter(), 0
+        for chunked, i, j, h_sep2, v_sep2 in self.calls:
+            brute_force_narrow(chunked, i, j, h_sep2, v_sep2, self.steps)
+            checks += len(i) * chunked.shape[1] ** 2 * self.steps
+        self.calls.clear()
+        self.seconds = 0.0
+        return time.perf_counter() - started, checks
 
 
 def tile_offsets_km(n: int, per_airfield: int) -> np.ndarray:
@@ -114,10 +176,12 @@ def uas_lines(n: int, seconds: int, rng: np.random.Generator) -> np.ndarray:
     return start[:, None] + np.arange(seconds)[None, :, None] * velocity[:, None]
 
 
-def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
-                uas_m: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float], int]:
+def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int, uas_m: np.ndarray | None = None,
+                narrow_numpy: bool = False) -> tuple[np.ndarray, dict[str, float], int, dict[str, float]]:
     """Seconds of each cycle after the history has filled, with one aircraft per track (and UAS),
-    the median seconds of each stage, and the median candidate pairs."""
+    the median seconds of each stage, the median candidate pairs, and the medians of the narrow
+    phase's distance checks, the brute force's seconds and checks, and the narrow phase's time
+    over the brute force's."""
     daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[])
     daemon.cycle.predictor = TiledAirfields(daemon.cycle.predictor)
     n, seconds, _ = tracks_km.shape
@@ -128,8 +192,10 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
         classes += [AircraftClass.UAV] * len(uas_m)
     velocity = np.gradient(positions, axis=1)  # m/s: 1 s apart
     ids = [AircraftId.adsb(0x100000 + i) for i in range(len(positions))]
-    durations, stages, pairs = [], [], []
+    durations, stages, pairs, limits = [], [], [], []
     detector = daemon.cycle.pipeline.detector
+    detector.narrow_numpy = narrow_numpy
+    recorded = RecordedNarrowPhase(detector)
     for second in range(seconds):
         now = START_TIME + second
         for i, aircraft in enumerate(ids):
@@ -146,12 +212,21 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
         durations.append(finished - started)
         stages.append((predicted - started, detector.last_broad_s, detector.last_narrow_s, finished - detected))
         pairs.append(detector.last_candidate_pairs)
+        if second >= PAST_STEPS:
+            narrow_s = recorded.seconds
+            brute_s, brute_checks = recorded.brute_force()
+            limits.append((detector.last_narrow_checks, narrow_s, brute_s, brute_checks,
+                           detector.last_narrow_s / brute_s if brute_s else np.nan,
+                           narrow_s / brute_s if brute_s else np.nan))
+        recorded.calls.clear()
+        recorded.seconds = 0.0
     used = daemon.cycle.predictions.most_common()
     print(f"  aircraft-cycles by predictor: {', '.join(f'{k} {v}' for k, v in used)}; "
           f"alerts raised {daemon.cycle.pipeline.events['raised']}", flush=True)
     median = np.median(np.array(stages[PAST_STEPS:]), axis=0)
     return (np.array(durations[PAST_STEPS:]), dict(zip(("predict", "broad", "narrow", "alerts"), median)),
-            int(np.median(pairs[PAST_STEPS:])))
+            int(np.median(pairs[PAST_STEPS:])),
+            dict(zip(("checks", "narrow_s", "brute_s", "brute_checks", "ratio", "proper_ratio"), np.median(np.array(limits), axis=0))))
 
 
 def rss_mib() -> float:
@@ -170,6 +245,7 @@ def main() -> int:
     parser.add_argument("--dense", action="store_true", help="every aircraft in one terminal area, with UAS")
     parser.add_argument("--uas-share", type=float, default=0.3, help="dense: share of the N that are UAS")
     parser.add_argument("--seconds", type=int, default=PAST_STEPS + 40, help="seconds fed per size")
+    parser.add_argument("--narrow", choices=("numba", "numpy"), default="numba", help="narrow phase to run")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
     if not args.data.is_dir():
@@ -193,13 +269,18 @@ def main() -> int:
             continue
         before = rss_mib()
         tracks = segments[rng.choice(len(segments), n - uas, replace=False)]
-        d, stage, pairs = cycle_times(cfg, tracks, n if args.dense else args.per_airfield,
-                                      uas_lines(uas, args.seconds, rng) if uas else None)
+        d, stage, pairs, limit = cycle_times(cfg, tracks, n if args.dense else args.per_airfield,
+                                             uas_lines(uas, args.seconds, rng) if uas else None, args.narrow == "numpy")
         d *= 1000
         print(f"N = {n:5d}: cycle p50 {np.median(d):7.1f} ms, p99 {np.percentile(d, 99):7.1f} ms, "
               f"max {d.max():7.1f} ms; stages p50 " + ", ".join(f"{k} {v * 1000:.1f}" for k, v in stage.items())
               + f" ms; {pairs} candidate pairs; RSS {before:.0f} -> {rss_mib():.0f} MiB "
               f"(peak {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB)", flush=True)
+        print(f"  narrow phase: {limit['checks']:,.0f} distance checks per cycle, "
+              f"{limit['checks'] / limit['brute_checks']:.2%} of the brute force's {limit['brute_checks']:,.0f}; "
+              f"brute force {limit['brute_s'] * 1000:.1f} ms ({limit['brute_checks'] / limit['brute_s'] / 1e6:.0f} M "
+              f"checks/s); narrow / brute force {limit['ratio']:.3f} "
+              f"(the comparisons alone, {limit['narrow_s'] * 1000:.1f} ms: {limit['proper_ratio']:.3f})", flush=True)
     return 0
 
 

@@ -95,8 +95,9 @@ class ConflictDetector:
         self._uas_marker = AirspaceRules(Separation(horizontal_m=1.0, vertical_m=1.0),
                                          Separation(horizontal_m=2.0, vertical_m=2.0), rules.ground)
         # Measurements of the last detect(): pairs past the broad phase, seconds in each phase.
-        self.last_candidate_pairs = 0
+        self.last_candidate_pairs = self.last_narrow_checks = 0
         self.last_broad_s = self.last_narrow_s = 0.0
+        self.narrow_numpy = False
 
     def detect(self, ids: list[AircraftId], now_positions: np.ndarray, samples: np.ndarray, state: AirspaceState,
                exempt: np.ndarray | None = None) -> list[Conflict]:
@@ -116,7 +117,7 @@ class ConflictDetector:
         future = samples[:, :, :self.lookahead_steps]
         started = time.perf_counter()
         first, second = self._candidates(now, future, state, exempt)
-        self.last_candidate_pairs = len(first)
+        self.last_candidate_pairs, self.last_narrow_checks = len(first), 0
         self.last_broad_s, started = time.perf_counter() - started, time.perf_counter()
         conflicts = []
         s = future.shape[1]
@@ -174,6 +175,37 @@ class ConflictDetector:
         never loses it and all 0.0 for a pair that has lost it now; the distances at the closest
         approach (L,) and (L,); and whether separation is lost now (L,).
 
+        Compiled (`narrow_kernel.narrow_pairs`), with exact pruning by the boxes of each
+        aircraft's and each sample's CHUNK_S-second chunks.
+        """
+        if self.narrow_numpy:
+            return self._narrow_numpy(now, chunked, boxes, i, j, h_sep, v_sep)
+        from utm_predict import narrow_kernel  # Numba loads at the first comparison, not at start-up
+
+        h_sep2, v_sep2 = h_sep**2, v_sep**2  # (P,)
+        gap_now = now[i] - now[j]  # (P, 3)
+        h2_now = gap_now[:, 0] ** 2 + gap_now[:, 1] ** 2
+        v2_now = gap_now[:, 2] ** 2
+        current = (h2_now < h_sep2) & (v2_now < v_sep2)
+        first, best, h2_min, v2_min, checks = narrow_kernel.narrow_pairs(chunked, *boxes, i, j, h_sep2, v_sep2,
+                                                                         self.lookahead_steps)
+        self.last_narrow_checks += checks
+        losing = np.flatnonzero(current | np.isfinite(first).any(axis=1))
+        current, first_loss = current[losing], np.sort(first[losing], axis=1)
+        first_loss[current] = 0.0
+        best, h2_min, v2_min = best[losing], h2_min[losing], v2_min[losing]
+        h2_now, v2_now = h2_now[losing], v2_now[losing]
+        later = best < np.maximum(h2_now / h_sep2[losing], v2_now / v_sep2[losing])
+        min_h = np.sqrt(np.where(later, h2_min, h2_now))
+        min_v = np.sqrt(np.where(later, v2_min, v2_now))
+        return losing, first_loss, min_h, min_v, current
+
+    def _narrow_numpy(self, now, chunked, boxes, i, j, h_sep, v_sep):
+        """The pairs (i, j) that lose separation: their indices (L,); the first-loss second of
+        each of their sample pairs (L, S·S), sorted along each row, inf for a sample pair that
+        never loses it and all 0.0 for a pair that has lost it now; the distances at the closest
+        approach (L,) and (L,); and whether separation is lost now (L,).
+
         Pruned in three steps, each exact: (1) per pair and CHUNK_S-second chunk, the boxes of
         all of each aircraft's samples; (2) within the chunks whose boxes come within the
         minima, the box of each sample; (3) every second of the sample pairs and chunks left.
@@ -204,6 +236,7 @@ class ConflictDetector:
         # Per item: its smallest severity max(h/H, v/V)², where in (sample pair, second) order it
         # first comes, and the squared distances there; the pair's closest approach is among them.
         n_items = len(items[0])
+        self.last_narrow_checks += n_items * CHUNK_S
         item_best, item_order = np.empty(n_items), np.empty(n_items, dtype=np.int64)
         item_h2, item_v2 = np.empty(n_items), np.empty(n_items)
         seconds = chunked.shape[2] * CHUNK_S
