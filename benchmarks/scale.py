@@ -32,7 +32,6 @@ N = 1000; dense, p99 under 1 s at N = 500 and 2 s at N = 1000 (GMR-net),
 
     python benchmarks/scale.py [--data ../shared/data/trajair] [--sizes 10,100,500,1000] [--predictor gmrnet]
     python benchmarks/scale.py --dense [--sizes 100,250,500,1000] [--uas-share 0.3] [--predictor cv]
-    python benchmarks/scale.py ... --narrow numpy   (the NumPy narrow phase instead of the compiled one)
 
 `tracking.max_aircraft` is lifted to the largest N, so every aircraft is tracked.
 """
@@ -176,8 +175,8 @@ def uas_lines(n: int, seconds: int, rng: np.random.Generator) -> np.ndarray:
     return start[:, None] + np.arange(seconds)[None, :, None] * velocity[:, None]
 
 
-def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int, uas_m: np.ndarray | None = None,
-                narrow_numpy: bool = False) -> tuple[np.ndarray, dict[str, float], int, dict[str, float]]:
+def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
+                uas_m: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float], int, dict[str, float]]:
     """Seconds of each cycle after the history has filled, with one aircraft per track (and UAS),
     the median seconds of each stage, the median candidate pairs, and the medians of the narrow
     phase's distance checks, the brute force's seconds and checks, and the narrow phase's time
@@ -194,7 +193,6 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int, ua
     ids = [AircraftId.adsb(0x100000 + i) for i in range(len(positions))]
     durations, stages, pairs, limits = [], [], [], []
     detector = daemon.cycle.pipeline.detector
-    detector.narrow_numpy = narrow_numpy
     recorded = RecordedNarrowPhase(detector)
     for second in range(seconds):
         now = START_TIME + second
@@ -245,7 +243,6 @@ def main() -> int:
     parser.add_argument("--dense", action="store_true", help="every aircraft in one terminal area, with UAS")
     parser.add_argument("--uas-share", type=float, default=0.3, help="dense: share of the N that are UAS")
     parser.add_argument("--seconds", type=int, default=PAST_STEPS + 40, help="seconds fed per size")
-    parser.add_argument("--narrow", choices=("numba", "numpy"), default="numba", help="narrow phase to run")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
     if not args.data.is_dir():
@@ -270,7 +267,7 @@ def main() -> int:
         before = rss_mib()
         tracks = segments[rng.choice(len(segments), n - uas, replace=False)]
         d, stage, pairs, limit = cycle_times(cfg, tracks, n if args.dense else args.per_airfield,
-                                             uas_lines(uas, args.seconds, rng) if uas else None, args.narrow == "numpy")
+                                             uas_lines(uas, args.seconds, rng) if uas else None)
         d *= 1000
         print(f"N = {n:5d}: cycle p50 {np.median(d):7.1f} ms, p99 {np.percentile(d, 99):7.1f} ms, "
               f"max {d.max():7.1f} ms; stages p50 " + ", ".join(f"{k} {v * 1000:.1f}" for k, v in stage.items())

@@ -16,7 +16,8 @@ span an axis-aligned box; only pairs whose boxes come within the widest
 separation of each other can lose it, and only pairs the airspace rules let
 conflict are kept. A k-d tree over the box centres finds those pairs without
 comparing all N² of them. Narrow phase: every sample of one aircraft against
-every sample of the other at every second, vectorised over pairs.
+every sample of the other at every second, compiled (`narrow_kernel`) and
+pruned exactly by the boxes of short spans of seconds.
 """
 
 from __future__ import annotations
@@ -36,8 +37,6 @@ from utm_predict.core import AircraftId
 CHUNK_ELEMENTS = 4_000_000
 # Seconds of one time chunk of the narrow phase's pruning.
 CHUNK_S = 10
-# (pair, sample pair, chunk) items compared second by second in one pass.
-ITEMS_PER_PASS = 50_000
 
 
 @dataclass(frozen=True)
@@ -97,7 +96,6 @@ class ConflictDetector:
         # Measurements of the last detect(): pairs past the broad phase, seconds in each phase.
         self.last_candidate_pairs = self.last_narrow_checks = 0
         self.last_broad_s = self.last_narrow_s = 0.0
-        self.narrow_numpy = False
 
     def detect(self, ids: list[AircraftId], now_positions: np.ndarray, samples: np.ndarray, state: AirspaceState,
                exempt: np.ndarray | None = None) -> list[Conflict]:
@@ -178,8 +176,6 @@ class ConflictDetector:
         Compiled (`narrow_kernel.narrow_pairs`), with exact pruning by the boxes of each
         aircraft's and each sample's CHUNK_S-second chunks.
         """
-        if self.narrow_numpy:
-            return self._narrow_numpy(now, chunked, boxes, i, j, h_sep, v_sep)
         from utm_predict import narrow_kernel  # Numba loads at the first comparison, not at start-up
 
         h_sep2, v_sep2 = h_sep**2, v_sep**2  # (P,)
@@ -199,98 +195,6 @@ class ConflictDetector:
         min_h = np.sqrt(np.where(later, h2_min, h2_now))
         min_v = np.sqrt(np.where(later, v2_min, v2_now))
         return losing, first_loss, min_h, min_v, current
-
-    def _narrow_numpy(self, now, chunked, boxes, i, j, h_sep, v_sep):
-        """The pairs (i, j) that lose separation: their indices (L,); the first-loss second of
-        each of their sample pairs (L, S·S), sorted along each row, inf for a sample pair that
-        never loses it and all 0.0 for a pair that has lost it now; the distances at the closest
-        approach (L,) and (L,); and whether separation is lost now (L,).
-
-        Pruned in three steps, each exact: (1) per pair and CHUNK_S-second chunk, the boxes of
-        all of each aircraft's samples; (2) within the chunks whose boxes come within the
-        minima, the box of each sample; (3) every second of the sample pairs and chunks left.
-        A sample pair outside the minima on one axis of its boxes cannot lose separation
-        there, and its severity max(h/H, v/V) is at least 1, so the closest approach of a
-        losing pair (severity under 1) is always among the seconds compared.
-        """
-        p, s = len(i), chunked.shape[1]
-        h_sep2, v_sep2 = h_sep**2, v_sep**2  # (P,)
-        gap_now = now[i] - now[j]  # (P, 3)
-        h2_now = gap_now[:, 0] ** 2 + gap_now[:, 1] ** 2
-        v2_now = gap_now[:, 2] ** 2
-        current = (h2_now < h_sep2) & (v2_now < v_sep2)
-
-        sample_low, sample_high, low, high = boxes
-        margin = np.column_stack([h_sep, h_sep, v_sep])  # (P, 3)
-        near = np.all((low[i] <= high[j] + margin[:, None]) & (low[j] <= high[i] + margin[:, None]), axis=-1)
-        pair, chunk = np.nonzero(near)  # (P, C) → the pair and chunk of each near item
-        m = margin[pair][:, None, None]
-        ia, ib = i[pair], j[pair]
-        sample_near = np.all((sample_low[ia, :, chunk][:, :, None] <= sample_high[ib, :, chunk][:, None] + m)
-                             & (sample_low[ib, :, chunk][:, None] <= sample_high[ia, :, chunk][:, :, None] + m),
-                             axis=-1)
-        item, sa, sb = np.nonzero(sample_near)  # the sample pairs of each item that may lose separation
-        items = (pair[item], chunk[item], sa, sb)
-
-        first = np.full((p, s * s), np.inf)  # first second of loss of each sample pair
-        # Per item: its smallest severity max(h/H, v/V)², where in (sample pair, second) order it
-        # first comes, and the squared distances there; the pair's closest approach is among them.
-        n_items = len(items[0])
-        self.last_narrow_checks += n_items * CHUNK_S
-        item_best, item_order = np.empty(n_items), np.empty(n_items, dtype=np.int64)
-        item_h2, item_v2 = np.empty(n_items), np.empty(n_items)
-        seconds = chunked.shape[2] * CHUNK_S
-        for part, q, c, ka, kb, h2, v2 in _passes(chunked, i, j, items):
-            los = (h2 < h_sep2[q, None]) & (v2 < v_sep2[q, None])
-            hit = los.any(axis=1)
-            np.minimum.at(first, (q[hit], ka[hit] * s + kb[hit]), c[hit] * CHUNK_S + los[hit].argmax(axis=1) + 1.0)
-            severity = np.maximum(h2 / h_sep2[q, None], v2 / v_sep2[q, None])
-            severity[np.isnan(severity)] = np.inf  # the padded seconds past the lookahead
-            second = severity.argmin(axis=1)
-            rows = np.arange(len(q))
-            item_best[part], item_h2[part], item_v2[part] = severity[rows, second], h2[rows, second], v2[rows, second]
-            item_order[part] = (ka * s + kb) * seconds + c * CHUNK_S + second
-
-        losing = np.flatnonzero(current | np.isfinite(first).any(axis=1))
-        current, first_loss = current[losing], np.sort(first[losing], axis=1)
-        first_loss[current] = 0.0
-        if len(losing) == 0:
-            nothing = np.zeros(0)
-            return losing, first_loss, nothing, nothing, current
-        best, h2_min, v2_min = _closest(p, items[0], item_best, item_order, item_h2, item_v2)
-        best, h2_min, v2_min = best[losing], h2_min[losing], v2_min[losing]
-        h2_now, v2_now = h2_now[losing], v2_now[losing]
-        later = best < np.maximum(h2_now / h_sep2[losing], v2_now / v_sep2[losing])
-        min_h = np.sqrt(np.where(later, h2_min, h2_now))
-        min_v = np.sqrt(np.where(later, v2_min, v2_now))
-        return losing, first_loss, min_h, min_v, current
-
-
-def _passes(chunked: np.ndarray, i: np.ndarray, j: np.ndarray, items: tuple):
-    """Squared horizontal and vertical gaps (M, CHUNK_S) of the (pair, chunk, sample a, sample b)
-    items, ITEMS_PER_PASS at a time, with the pass's slice of the items and their indices."""
-    pair, chunk, sa, sb = items
-    for start in range(0, len(pair), ITEMS_PER_PASS):
-        part = slice(start, start + ITEMS_PER_PASS)
-        q, c, ka, kb = pair[part], chunk[part], sa[part], sb[part]
-        d = chunked[i[q], ka, c] - chunked[j[q], kb, c]  # (M, CHUNK_S, 3)
-        yield part, q, c, ka, kb, d[..., 0] ** 2 + d[..., 1] ** 2, d[..., 2] ** 2
-
-
-def _closest(p: int, pair: np.ndarray, item_best: np.ndarray, item_order: np.ndarray, item_h2: np.ndarray,
-             item_v2: np.ndarray):
-    """Per pair: the smallest severity over its items and the squared distances where it first
-    comes in (sample a, sample b, second) order, as a scan of every second would pick (inf where
-    the pair has no item)."""
-    best = np.full(p, np.inf)
-    np.minimum.at(best, pair, item_best)
-    candidate = item_best == best[pair]
-    order = np.full(p, np.iinfo(np.int64).max)
-    np.minimum.at(order, pair[candidate], item_order[candidate])
-    chosen = candidate & (item_order == order[pair])
-    h2_min, v2_min = np.full(p, np.inf), np.full(p, np.inf)
-    h2_min[pair[chosen]], v2_min[pair[chosen]] = item_h2[chosen], item_v2[chosen]
-    return best, h2_min, v2_min
 
 
 def _chunked(future: np.ndarray) -> np.ndarray:
