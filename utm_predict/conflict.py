@@ -33,8 +33,8 @@ from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.config import Separation
 from utm_predict.core import AircraftId
 
-# Elements of one (pairs × S × S × seconds) block: bounds the narrow phase's memory.
-CHUNK_ELEMENTS = 4_000_000
+# Elements of one (pairs × S × S) block of first-loss seconds: bounds the narrow phase's memory.
+CHUNK_ELEMENTS = 1_000_000
 # Seconds of one time chunk of the narrow phase's pruning.
 CHUNK_S = 10
 
@@ -124,7 +124,7 @@ class ConflictDetector:
             chunked = _chunked(future)
             sample_low, sample_high = _sample_boxes(future)
             boxes = (sample_low, sample_high, sample_low.min(axis=1), sample_high.max(axis=1))
-        pairs_per_chunk = max(1, CHUNK_ELEMENTS // (s * s * future.shape[2]))
+        pairs_per_chunk = max(1, CHUNK_ELEMENTS // (s * s))
         for start in range(0, len(first), pairs_per_chunk):
             i, j = first[start:start + pairs_per_chunk], second[start:start + pairs_per_chunk]
             h_sep, v_sep = self.rules.minima(state, i, j)
