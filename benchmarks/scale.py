@@ -179,8 +179,8 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
                 uas_m: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float], int, dict[str, float]]:
     """Seconds of each cycle after the history has filled, with one aircraft per track (and UAS),
     the median seconds of each stage, the median candidate pairs, and the medians of the narrow
-    phase's distance checks, the brute force's seconds and checks, and the narrow phase's time
-    over the brute force's."""
+    phase's distance checks and seconds in `_narrow` itself, the brute force's seconds and checks,
+    and the narrow stage's and `_narrow`'s time over the brute force's."""
     daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[])
     daemon.cycle.predictor = TiledAirfields(daemon.cycle.predictor)
     n, seconds, _ = tracks_km.shape
@@ -224,7 +224,8 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
     median = np.median(np.array(stages[PAST_STEPS:]), axis=0)
     return (np.array(durations[PAST_STEPS:]), dict(zip(("predict", "broad", "narrow", "alerts"), median)),
             int(np.median(pairs[PAST_STEPS:])),
-            dict(zip(("checks", "narrow_s", "brute_s", "brute_checks", "ratio", "proper_ratio"), np.median(np.array(limits), axis=0))))
+            dict(zip(("checks", "narrow_s", "brute_s", "brute_checks", "ratio", "proper_ratio"),
+                     np.median(np.array(limits), axis=0))))
 
 
 def rss_mib() -> float:

@@ -259,3 +259,34 @@ def test_a_pair_losing_separation_now_and_never_again_is_a_current_conflict_alik
     pruned = ConflictDetector(rules, LOOKAHEAD).detect(["A", "B"], now, samples, _state(2))
     assert [c.current_los for c in pruned] == [True]
     assert pruned == BruteForceDetector(rules, LOOKAHEAD).detect(["A", "B"], now, samples, _state(2))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_broad_phase_finds_every_pair_an_all_pairs_box_test_finds_and_in_pair_order(seed: int) -> None:
+    """Dense scenes with manned aircraft and UAS, some on the ground, and exempt pairs: the candidate
+    pairs are exactly the pairs whose scaled boxes come within the widest separation on every axis
+    and that the rules let conflict, sorted by pair."""
+    rng = np.random.default_rng(seed)
+    a, s = 300, 5
+    now = np.column_stack([rng.uniform(-6000, 6000, (a, 2)), rng.uniform(0, 900, a)])
+    velocity = np.column_stack([rng.normal(0, 30, (a, 2)), rng.normal(0, 2, a)])
+    t = np.arange(1, 121)[None, None, :, None]
+    samples = now[:, None, None] + t * velocity[:, None, None] + np.cumsum(rng.normal(0, 2.0, (a, s, 120, 3)), axis=2)
+    uas = rng.random(a) < 0.4
+    state = _state(a, on_ground=rng.random(a) < 0.05, manned_at_field_level=(now[:, 2] < 30) & ~uas, manned=~uas)
+    exempt = rng.integers(0, a, (40, 2))
+    exempt = exempt[exempt[:, 0] != exempt[:, 1]]
+    detector = ConflictDetector(AirspaceRules.from_config(config.load()), 120)
+    first, second = detector._candidates(now, samples, state, exempt)
+
+    widest = detector.rules.widest
+    points = np.concatenate([now[:, None], samples.reshape(a, -1, 3)], axis=1)
+    scale = np.array([1.0, 1.0, widest.horizontal_m / widest.vertical_m])
+    centre = (points.min(axis=1) + points.max(axis=1)) / 2 * scale
+    half = (points.max(axis=1) - points.min(axis=1)) / 2 * scale
+    i, j = np.triu_indices(a, 1)
+    keep = np.all(np.abs(centre[i] - centre[j]) <= half[i] + half[j] + widest.horizontal_m, axis=1)
+    keep &= detector.rules.may_conflict(state, i, j)
+    keep &= ~np.isin(i * a + j, exempt.min(axis=1) * a + exempt.max(axis=1))
+    assert 1000 < keep.sum() < len(i)
+    assert np.array_equal(first, i[keep]) and np.array_equal(second, j[keep])

@@ -14,10 +14,10 @@ share of sample pairs losing separation within its own horizon.
 Broad phase: each aircraft's present position and samples over the lookahead
 span an axis-aligned box; only pairs whose boxes come within the widest
 separation of each other can lose it, and only pairs the airspace rules let
-conflict are kept. A k-d tree over the box centres finds those pairs without
-comparing all N² of them. Narrow phase: every sample of one aircraft against
-every sample of the other at every second, compiled (`narrow_kernel`) and
-pruned exactly by the boxes of short spans of seconds.
+conflict are kept. A compiled sweep along x over the boxes
+(`conflict_kernels`) finds those pairs without comparing all N² of them. Narrow phase: every sample of one aircraft against
+every sample of the other at every second, compiled and pruned exactly by
+the boxes of short spans of seconds.
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.config import Separation
@@ -150,21 +149,21 @@ class ConflictDetector:
         low = np.minimum(now, np.column_stack([f.min(axis=1) for f in flat]))
         high = np.maximum(now, np.column_stack([f.max(axis=1) for f in flat]))
         # Scale up so the vertical separation measures the same as the horizontal one:
-        # one query radius then serves all three axes.
+        # one margin then serves all three axes.
         scale = np.array([1.0, 1.0, widest.horizontal_m / widest.vertical_m])
         centre = (low + high) / 2 * scale
         half = (high - low) / 2 * scale
-        radius = 2 * half.max() + widest.horizontal_m
-        pairs = cKDTree(centre).query_pairs(radius, p=np.inf, output_type="ndarray")
+        from utm_predict import conflict_kernels  # Numba loads at the first comparison, not at start-up
+
+        pairs = conflict_kernels.box_pairs(centre, half, widest.horizontal_m, np.argsort(centre[:, 0], kind="stable"))
         if len(pairs) == 0:
             return empty, empty
-        i, j = pairs.min(axis=1), pairs.max(axis=1)
-        keep = np.all(np.abs(centre[i] - centre[j]) <= half[i] + half[j] + widest.horizontal_m, axis=1)
-        keep &= self.rules.may_conflict(state, i, j)
+        i, j = pairs[:, 0], pairs[:, 1]
+        keep = self.rules.may_conflict(state, i, j)
         if exempt is not None and len(exempt):
             n = len(now)
             keep &= ~np.isin(i * n + j, exempt.min(axis=1) * n + exempt.max(axis=1))
-        order = np.lexsort((j[keep], i[keep]))  # repeatable order, whatever the tree returns
+        order = np.lexsort((j[keep], i[keep]))  # by pair, not in the sweep's order
         return i[keep][order], j[keep][order]
 
     def _narrow(self, now, chunked, boxes, i, j, h_sep, v_sep):
@@ -173,17 +172,17 @@ class ConflictDetector:
         never loses it and all 0.0 for a pair that has lost it now; the distances at the closest
         approach (L,) and (L,); and whether separation is lost now (L,).
 
-        Compiled (`narrow_kernel.narrow_pairs`), with exact pruning by the boxes of each
+        Compiled (`conflict_kernels.narrow_pairs`), with exact pruning by the boxes of each
         aircraft's and each sample's CHUNK_S-second chunks.
         """
-        from utm_predict import narrow_kernel  # Numba loads at the first comparison, not at start-up
+        from utm_predict import conflict_kernels  # Numba loads at the first comparison, not at start-up
 
         h_sep2, v_sep2 = h_sep**2, v_sep**2  # (P,)
         gap_now = now[i] - now[j]  # (P, 3)
         h2_now = gap_now[:, 0] ** 2 + gap_now[:, 1] ** 2
         v2_now = gap_now[:, 2] ** 2
         current = (h2_now < h_sep2) & (v2_now < v_sep2)
-        first, best, h2_min, v2_min, checks = narrow_kernel.narrow_pairs(chunked, *boxes, i, j, h_sep2, v_sep2,
+        first, best, h2_min, v2_min, checks = conflict_kernels.narrow_pairs(chunked, *boxes, i, j, h_sep2, v_sep2,
                                                                          self.lookahead_steps)
         self.last_narrow_checks += checks
         losing = np.flatnonzero(current | np.isfinite(first).any(axis=1))

@@ -1,4 +1,4 @@
-"""The conflict detector's narrow phase, compiled with Numba.
+"""The conflict detector's broad-phase sweep and narrow phase, compiled with Numba.
 
 Imported by `conflict` on the first detection with candidate pairs, so that
 commands which never compare two aircraft (help, a config error) do not load
@@ -105,3 +105,37 @@ def _narrow_pairs(chunked, sample_low, sample_high, low, high, i, j, h_sep2, v_s
 
 
 narrow_pairs = _compiled(_narrow_pairs)
+
+
+def _box_pairs(centre, half, widest, order):
+    """Index pairs (i < j) of the boxes (centre, half: (N, 3)) within `widest` of each other on
+    every axis, |centre_i - centre_j| <= half_i + half_j + widest, found by a sweep along x over
+    the boxes in `order` (sorted by centre x). Counted in one sweep, written in a second."""
+    n = len(order)
+    reach_x = half[:, 0].max() + widest
+    pairs = np.empty((0, 2), dtype=np.int64)
+    for write in (False, True):
+        count = 0
+        for start in range(n):
+            p = order[start]
+            # A little beyond the exact bound, so rounding never ends the sweep before a near box.
+            stop_x = centre[p, 0] + (half[p, 0] + reach_x) * (1.0 + 1e-9) + 1e-9 * abs(centre[p, 0])
+            for k in range(start + 1, n):
+                q = order[k]
+                if centre[q, 0] > stop_x:
+                    break
+                near = True
+                for axis in range(3):
+                    if not abs(centre[p, axis] - centre[q, axis]) <= half[p, axis] + half[q, axis] + widest:
+                        near = False
+                        break
+                if near:
+                    if write:
+                        pairs[count, 0], pairs[count, 1] = min(p, q), max(p, q)
+                    count += 1
+        if not write:
+            pairs = np.empty((count, 2), dtype=np.int64)
+    return pairs
+
+
+box_pairs = _compiled(_box_pairs)
