@@ -9,7 +9,7 @@ import pytest
 
 from utm_predict import config
 from utm_predict.alerts import AlertManager, JsonlSink, LogSink, MemorySink
-from utm_predict.conflict import Conflict
+from utm_predict.conflict import Conflict, ConflictSet
 from utm_predict.core import AircraftId
 
 # Pinned, so the lifecycle is tested whatever the shipped defaults:
@@ -26,10 +26,18 @@ A1B2C3, SYS1 = PAIR = (AircraftId.adsb(0xA1B2C3), AircraftId.own_uav(1))
 SAMPLE_PAIRS = 10_000
 
 
-def _conflict(p: float, t_los: float = 40.0, pair=PAIR, current: bool = False, uas: bool = False) -> Conflict:
+def _record(p: float, t_los: float = 40.0, pair=PAIR, current: bool = False, uas: bool = False) -> Conflict:
     """A share p of the sample pairs first losing separation at t_los (judged on the UAS minima if `uas`)."""
     losing = SAMPLE_PAIRS if current else round(p * SAMPLE_PAIRS)
     return Conflict(pair, (0.0 if current else t_los,) * losing, SAMPLE_PAIRS, 140.24, 12.46, current, uas)
+
+
+def _conflict(p: float, t_los: float = 40.0, pair=PAIR, current: bool = False, uas: bool = False) -> ConflictSet:
+    """That pair alone."""
+    return ConflictSet.of([_record(p, t_los, pair, current, uas)])
+
+
+NONE = ConflictSet.of([])
 
 
 def _manager(*sinks) -> AlertManager:
@@ -41,7 +49,7 @@ def _run(manager: AlertManager, probabilities, predictor_of=None, t_los: float =
     coming a second nearer each second, as predicted; (second, event, level) of each event."""
     out = []
     for k, p in enumerate(probabilities):
-        conflicts = [] if p is None else [_conflict(p, t_los - k)]
+        conflicts = NONE if p is None else _conflict(p, t_los - k)
         for e in manager.update(T0 + k, conflicts, predictor_of or {A1B2C3: "gmrnet", SYS1: "gmrnet"}):
             out.append((k, e.event, e.level))
     return out
@@ -74,7 +82,7 @@ def test_time_to_loss_decides_the_level() -> None:
 
 def test_current_loss_is_the_most_severe_level() -> None:
     manager = _manager()
-    raised, loss = manager.update(T0, [_conflict(0.01, current=True)], lambda a: "cv")
+    raised, loss = manager.update(T0, _conflict(0.01, current=True), lambda a: "cv")
     assert (raised.event, raised.level, raised.current_los, raised.time_to_los_s) == ("raised", "warning", True, 0.0)
     assert (loss.event, loss.level, loss.time_to_los_s, loss.probability) == ("loss", "warning", 0.0, 1.0)
 
@@ -92,7 +100,7 @@ def test_each_episode_gets_its_own_stable_id() -> None:
 
 
 def test_mixed_predictors_are_named_together() -> None:
-    (event,) = _manager().update(T0, [_conflict(0.7)], {A1B2C3: "gmrnet", SYS1: "cv"})
+    (event,) = _manager().update(T0, _conflict(0.7), {A1B2C3: "gmrnet", SYS1: "cv"})
     assert event.predictor == "cv+gmrnet"
 
 
@@ -100,7 +108,7 @@ def test_jsonl_record_has_the_documented_keys_in_order(tmp_path) -> None:
     path = tmp_path / "alerts.jsonl"
     path.write_text('{"earlier": "run"}\n')
     manager = _manager(JsonlSink(str(path)))
-    manager.update(T0 + 12.0, [_conflict(0.64127, 37.0)], {A1B2C3: "gmrnet", SYS1: "gmrnet"})
+    manager.update(T0 + 12.0, _conflict(0.64127, 37.0), {A1B2C3: "gmrnet", SYS1: "gmrnet"})
     # Written and flushed before close: a crash now would lose nothing.
     lines = path.read_text().splitlines()
     assert lines[0] == '{"earlier": "run"}' and len(lines) == 2
@@ -119,8 +127,8 @@ def test_jsonl_record_has_the_documented_keys_in_order(tmp_path) -> None:
 def _clear_reason(tracked_at_clear: dict) -> str:
     """Raise at once, then no conflict for the hold time while `tracked_at_clear` are the tracked aircraft."""
     manager = _manager()
-    manager.update(T0, [_conflict(0.7)], {A1B2C3: "cv", SYS1: "cv"})
-    events = [e for k in range(1, 7) for e in manager.update(T0 + k, [], tracked_at_clear)]
+    manager.update(T0, _conflict(0.7), {A1B2C3: "cv", SYS1: "cv"})
+    events = [e for k in range(1, 7) for e in manager.update(T0 + k, NONE, tracked_at_clear)]
     (cleared,) = events
     assert cleared.event == "cleared"
     return cleared.to_dict()["reason"]
@@ -131,7 +139,7 @@ def test_cleared_events_say_why() -> None:
     assert _clear_reason({A1B2C3: "cv"}) == "aircraft lost"
     assert _clear_reason({}) == "aircraft lost"  # fewer than two aircraft: the daemon predicts nothing
     manager = _manager()
-    manager.update(T0, [_conflict(0.7)], lambda a: "cv")
+    manager.update(T0, _conflict(0.7), lambda a: "cv")
     (cleared,) = manager.clear_all(T0 + 1)
     assert cleared.to_dict()["reason"] == "new recording"
 
@@ -144,7 +152,7 @@ def test_only_cleared_records_carry_a_reason() -> None:
 
 def test_jsonl_to_stdout(capsys) -> None:
     manager = _manager(JsonlSink("-"))
-    manager.update(T0, [_conflict(0.3)], lambda a: "cv")
+    manager.update(T0, _conflict(0.3), lambda a: "cv")
     manager.close(T0 + 1)
     assert json.loads(capsys.readouterr().out)["event"] == "raised"
 
@@ -184,7 +192,7 @@ def test_raise_waits_for_the_conflict_to_persist() -> None:
 
 def test_a_loss_of_separation_now_is_raised_without_waiting() -> None:
     manager = _confirming_manager(10)
-    events = manager.update(T0, [_conflict(1.0, current=True)], {A1B2C3: "cv", SYS1: "cv"})
+    events = manager.update(T0, _conflict(1.0, current=True), {A1B2C3: "cv", SYS1: "cv"})
     assert [(e.event, e.level, e.current_los) for e in events] == [("raised", "warning", True),
                                                                     ("loss", "warning", True)]
 
@@ -194,7 +202,7 @@ TRACKED = {A1B2C3: "cv", SYS1: "cv"}
 
 def _feed(manager: AlertManager, conflicts) -> list:
     """One cycle a second of the given conflicts (None: no conflict); every event."""
-    return [e for k, c in enumerate(conflicts) for e in manager.update(T0 + k, [] if c is None else [c], TRACKED)]
+    return [e for k, c in enumerate(conflicts) for e in manager.update(T0 + k, NONE if c is None else c, TRACKED)]
 
 
 def test_a_time_to_loss_that_does_not_count_down_is_updated_once_it_is_5_s_off() -> None:
@@ -244,8 +252,9 @@ def test_a_pair_on_the_uas_minima_is_judged_with_the_uas_levels() -> None:
                                         "max_time_to_los_s: 30}, {name: warning, min_probability: 0.5, "
                                         "max_time_to_los_s: 10}]"]).alert_levels_uas
     manager = AlertManager(CFG.alert_levels, uas_levels, CFG.hysteresis, [])
-    assert manager.level_of(_conflict(0.9, 40.0)) == 1 and manager.level_of(_conflict(0.9, 40.0, uas=True)) == -1
-    assert manager.level_of(_conflict(0.9, 20.0, uas=True)) == 0
+    assert manager.levels_of(_conflict(0.9, 40.0)).tolist() == [1]
+    assert manager.levels_of(_conflict(0.9, 40.0, uas=True)).tolist() == [-1]
+    assert manager.levels_of(_conflict(0.9, 20.0, uas=True)).tolist() == [0]
     # Its clearing threshold is the UAS first level's too: 0.2 x 0.5 within 30 s, and a loss 40 s
     # away is beyond that horizon (the manned one, 120 s, would hold the alert).
     events = _feed(manager, [_conflict(0.9, 20.0, uas=True)] + [_conflict(0.9, 40.0, uas=True)] * 6)
@@ -256,3 +265,26 @@ def test_a_pair_on_the_uas_minima_is_judged_with_the_uas_levels() -> None:
 def test_both_level_sets_must_name_the_same_levels() -> None:
     with pytest.raises(ValueError, match="same levels"):
         AlertManager(CFG.alert_levels, CFG.alert_levels[:1], CFG.hysteresis, [])
+
+
+def test_pairs_alerting_in_the_same_cycles_each_get_the_events_they_would_alone() -> None:
+    """One cycle's decisions are taken over all its pairs at once; no pair's events depend on another's."""
+    pairs = [(AircraftId.adsb(0xA00000 + k), AircraftId.own_uav(k + 1)) for k in range(5)]
+    shares = [[0.3, 0.6, 0.6, None, None, None, None, None, None, 0.3],
+              [0.6, 0.45, 0.45, 0.45, 0.45, 0.45, 0.45, 0.45, 0.45, 0.45],
+              [None, 0.3, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.6, 0.6],
+              [1.0, 1.0, 0.6, 1.0, None, 0.6, 0.6, 0.6, 0.6, 0.6],
+              [0.21, 0.19, 0.22, 0.18, 0.2, 0.17, 0.23, 0.16, 0.19, 0.21]]
+    tracked = {a: "cv" for pair in pairs for a in pair}
+
+    def cycles(chosen: list[int]) -> list[ConflictSet]:
+        return [ConflictSet.of([_record(shares[k][t], 40.0 - 3 * t, pairs[k], current=shares[k][t] == 1.0)
+                                for k in chosen if shares[k][t] is not None]) for t in range(10)]
+
+    together, alone, kinds = _manager(), [_manager() for _ in pairs], set()
+    for t, conflicts in enumerate(cycles(list(range(len(pairs))))):
+        expected = [e for k in range(len(pairs)) for e in alone[k].update(T0 + t, cycles([k])[t], tracked)]
+        assert together.update(T0 + t, conflicts, tracked) == expected
+        kinds |= {e.event for e in expected}
+    assert kinds == {"raised", "updated", "loss", "cleared"}
+    assert together.active == {pair: level for manager in alone for pair, level in manager.active.items()}

@@ -17,7 +17,7 @@ import pytest
 
 from utm_predict import config
 from utm_predict.alerts import MAX_LINE_BYTES, AlertManager, JsonlSink
-from utm_predict.conflict import Conflict
+from utm_predict.conflict import Conflict, ConflictSet
 from utm_predict.core import AircraftId
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,9 +43,10 @@ def _manager(path: Path) -> AlertManager:
     return AlertManager(CFG.alert_levels, CFG.alert_levels_uas, CFG.hysteresis, [JsonlSink(str(path))])
 
 
-def _conflict(pair=("A1B2C3", "sys1")) -> Conflict:
+def _conflict(pair=("A1B2C3", "sys1")) -> ConflictSet:
     aircraft = (AircraftId.from_text(pair[0]), AircraftId.from_text(pair[1]))
-    return Conflict(aircraft, (15.0,) * 9, 10, 100.0, 10.0, False, False)  # meets the default caution level
+    # Meets the default caution level.
+    return ConflictSet.of([Conflict(aircraft, (15.0,) * 9, 10, 100.0, 10.0, False, False)])
 
 
 def _lines(path: Path) -> list[str]:
@@ -58,7 +59,7 @@ def test_a_torn_last_line_is_continued_on_a_fresh_line(tmp_path: Path) -> None:
     torn = _record("updated", "00000001", "warning")[:57]  # the power went mid-write
     path.write_text(whole + "\n" + torn)
     manager = _manager(path)
-    manager.update(T0 + 10, [_conflict(("B00001", "B00002"))], lambda a: "cv")
+    manager.update(T0 + 10, _conflict(("B00001", "B00002")), lambda a: "cv")
     lines = _lines(path)
     assert lines[:2] == [whole, torn] and lines[-1] == ""
     assert [json.loads(line)["event"] for line in lines[2:-1]] == ["cleared", "raised"]
@@ -70,7 +71,7 @@ def test_a_whole_file_is_continued_without_a_blank_line(tmp_path: Path, content:
     path = tmp_path / "alerts.jsonl"
     path.write_text(content)
     manager = _manager(path)
-    manager.update(T0, [_conflict()], lambda a: "cv")
+    manager.update(T0, _conflict(), lambda a: "cv")
     manager.close(T0 + 1)
     assert "\n\n" not in path.read_text() and json.loads(_lines(path)[-2])["event"] == "raised"
 
@@ -78,7 +79,7 @@ def test_a_whole_file_is_continued_without_a_blank_line(tmp_path: Path, content:
 def test_a_missing_file_is_created(tmp_path: Path) -> None:
     path = tmp_path / "alerts.jsonl"
     manager = _manager(path)
-    manager.update(T0, [_conflict()], lambda a: "cv")
+    manager.update(T0, _conflict(), lambda a: "cv")
     manager.close(T0 + 1)
     assert [json.loads(line)["event"] for line in _lines(path)[:-1]] == ["raised"]
 
@@ -102,8 +103,8 @@ def test_open_alerts_are_closed_at_the_first_cycle_before_its_events(tmp_path: P
     manager = _manager(path)
     restarted_at = T0 + 3600
     TRACKED = {AircraftId.adsb(0xA00001): "cv", AircraftId.adsb(0xA00002): "cv"}
-    events = manager.update(restarted_at, [_conflict(("A00001", "A00002"))], TRACKED)
-    manager.update(restarted_at + 1, [_conflict(("A00001", "A00002"))], TRACKED)
+    events = manager.update(restarted_at, _conflict(("A00001", "A00002")), TRACKED)
+    manager.update(restarted_at + 1, _conflict(("A00001", "A00002")), TRACKED)
     written = [json.loads(line) for line in _lines(path)[len(earlier):-1]]
     restart, again = written[:2], written[2:]
     assert [(r["alert_id"], r["aircraft"], r["level"]) for r in restart] == [
@@ -135,7 +136,7 @@ def test_unreadable_lines_are_skipped(tmp_path: Path) -> None:
     ]
     path.write_bytes("\n".join(lines).encode() + b"\n\xff\xfe\"alert_id\"\x80\n")
     manager = _manager(path)
-    manager.update(T0 + 100, [], lambda a: "cv")
+    manager.update(T0 + 100, ConflictSet.of([]), lambda a: "cv")
     closed = [json.loads(line) for line in _lines(path)[len(lines) + 1:-1]]
     assert [(r["alert_id"], r["reason"]) for r in closed] == [("bbbb0001", "restart"), ("bbbb0003", "restart")]
     manager.close(T0 + 101)
@@ -147,7 +148,7 @@ def test_an_overlong_line_is_not_read_as_records(tmp_path: Path) -> None:
     hidden = _record("raised", "cccc0001")
     path.write_text("x" * MAX_LINE_BYTES + hidden + "\n" + "y" * (MAX_LINE_BYTES - 1) + "\n" + hidden + "\n")
     manager = _manager(path)
-    manager.update(T0 + 100, [], lambda a: "cv")
+    manager.update(T0 + 100, ConflictSet.of([]), lambda a: "cv")
     closed = [json.loads(line) for line in _lines(path)[3:-1]]
     assert [r["alert_id"] for r in closed] == ["cccc0001"]  # only the whole line's, once
     manager.close(T0 + 101)

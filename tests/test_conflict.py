@@ -97,15 +97,15 @@ def test_closest_approach_distances_of_a_head_on_pass() -> None:
 
 
 def test_parallel_tracks_outside_separation_are_not_a_conflict() -> None:
-    assert _detect([[0, 0, 300], [0, 1000, 300]], [[50, 0, 0], [50, 0, 0]]) == []
+    assert not _detect([[0, 0, 300], [0, 1000, 300]], [[50, 0, 0], [50, 0, 0]])
     # Same track, one above the other by more than the vertical separation.
-    assert _detect([[0, 0, 300], [0, 0, 400]], [[50, 0, 0], [50, 0, 0]]) == []
+    assert not _detect([[0, 0, 300], [0, 0, 400]], [[50, 0, 0], [50, 0, 0]])
 
 
 def test_head_on_that_meets_after_the_lookahead_is_not_a_conflict() -> None:
     now, velocity = [[-8000, 0, 300], [8000, 0, 300]], [[50, 0, 0], [-50, 0, 0]]  # LoS at 154 s
     assert _closed_form_entry(np.subtract(*now[::-1]), np.subtract(*velocity[::-1])) is None
-    assert _detect(now, velocity) == []
+    assert not _detect(now, velocity)
 
 
 def test_current_loss_of_separation() -> None:
@@ -116,7 +116,7 @@ def test_current_loss_of_separation() -> None:
 
 def test_two_parked_aircraft_are_not_a_conflict_but_a_landing_over_one_is() -> None:
     parked = [[0, 0, 0], [25, 0, 0]]
-    assert _detect(parked, np.zeros((2, 3)), on_ground=(True, True)) == []
+    assert not _detect(parked, np.zeros((2, 3)), on_ground=(True, True))
     (conflict,) = _detect([[0, 0, 0], [-3000, 0, 150]], [[0, 0, 0], [50, 0, -2.5]], on_ground=(True, False))
     assert conflict.probability == 1.0
 
@@ -124,7 +124,7 @@ def test_two_parked_aircraft_are_not_a_conflict_but_a_landing_over_one_is() -> N
 def test_a_take_off_roll_past_a_holding_aircraft_is_not_a_conflict_but_a_low_pass_is() -> None:
     holding, rolling = [0, 80, 0], [-600, 0, 2]
     velocity = [[0, 0, 0], [40, 0, 0]]
-    assert _detect([holding, rolling], velocity, on_ground=(True, False), at_field_level=(True, True)) == []
+    assert not _detect([holding, rolling], velocity, on_ground=(True, False), at_field_level=(True, True))
     # The same pass 150 m up is airborne traffic over a parked aircraft.
     low_pass = [-600, 0, 70]
     (conflict,) = _detect([holding, low_pass], velocity, on_ground=(True, False), at_field_level=(True, False))
@@ -134,15 +134,15 @@ def test_a_take_off_roll_past_a_holding_aircraft_is_not_a_conflict_but_a_low_pas
     (conflict,) = _detect([holding, rolling], velocity, on_ground=(True, False), at_field_level=(False, True),
                           manned=(False, True))
     assert conflict.current_los
-    assert _detect([holding, rolling], velocity, on_ground=(True, False), at_field_level=(False, True),
-                   manned=(False, True), parked=(True, False)) == []
+    assert not _detect([holding, rolling], velocity, on_ground=(True, False), at_field_level=(False, True),
+                       manned=(False, True), parked=(True, False))
 
 
 def test_two_uavs_are_held_to_the_uas_minima_and_a_uav_and_a_manned_aircraft_to_the_manned_ones() -> None:
     # Abeam at 150 m, level: inside 609.6 m, outside the UAS volume's 76.2 m.
     abeam = [[0, 0, 40], [0, 150, 40]]
     velocity = [[10, 0, 0], [10, 0, 0]]
-    assert _detect(abeam, velocity, manned=(False, False)) == []
+    assert not _detect(abeam, velocity, manned=(False, False))
     (conflict,) = _detect(abeam, velocity, manned=(False, True))
     assert conflict.current_los
     # Head-on 20 m apart laterally: the UAS minima do apply.
@@ -179,6 +179,24 @@ def test_each_horizon_counts_only_the_losses_within_it() -> None:
     assert conflict.probability_within(120) == pytest.approx(25 / 25)
     assert conflict.earliest_time_to_los_s == 6
     assert conflict.time_to_los_s == 100
+
+
+def test_a_conflict_set_comes_sorted_by_pair_and_its_figures_are_those_of_its_records() -> None:
+    """The arrays an alert level judges give, to the bit, what each pair's record says."""
+    rng = np.random.default_rng(5)
+    a, s = 40, 5
+    now = np.column_stack([rng.uniform(-8000, 8000, (a, 2)), rng.uniform(0, 400, a)])
+    velocity = np.column_stack([rng.normal(0, 50, (a, 2)), rng.normal(0, 3, a)])
+    t = np.arange(1, 121)[None, None, :, None]
+    samples = now[:, None, None] + t * (velocity[:, None, None] + rng.normal(0, 1.0, (a, s, 1, 3)))
+    ids = [f"{(k * 17) % a:02d}" for k in range(a)]  # not in order
+    conflicts = _detector().detect(ids, now, samples, _state(a))
+    records = list(conflicts)
+    assert len(records) > 5 and [c.aircraft for c in records] == sorted(tuple(sorted(c.aircraft)) for c in records)
+    for horizon in (10, 45.5, 120):
+        assert conflicts.probability_within(horizon).tolist() == [c.probability_within(horizon) for c in records]
+    assert conflicts.time_to_los_s.tolist() == [c.time_to_los_s for c in records]
+    assert conflicts.earliest_time_to_los_s.tolist() == [c.earliest_time_to_los_s for c in records]
 
 
 def test_broad_phase_keeps_only_the_near_pair_among_a_thousand() -> None:

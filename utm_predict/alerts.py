@@ -1,13 +1,13 @@
 """Alert lifecycle (raised, updated, loss, cleared) and the sinks that record it.
 
 Each pair is judged with one set of levels: `alert_levels_uas` when its conflict
-is judged on the UAS minima (`Conflict.uas_minima`), `alert_levels` otherwise.
+is judged on the UAS minima (`ConflictSet.uas_minima`), `alert_levels` otherwise.
 Both sets name the same levels in the same order, so a level index means the
 same for every pair; "the first level" below is the first of the pair's set.
 
 A pair meets a level when the share of its sample pairs whose first loss of
 separation comes within that level's `max_time_to_los_s` reaches the level's
-`min_probability` (`Conflict.probability_within`). Its alert is raised when it
+`min_probability` (`ConflictSet.probability_within`). Its alert is raised when it
 has met the first level for `hysteresis.raise_after_s` (at once for a loss of
 separation now). Its level rises at once; it falls, and the alert clears, only
 after the pair has stayed below for `hysteresis.clear_after_s`. Clearing also
@@ -21,7 +21,7 @@ An alert is `updated` when its level changes, when its time to loss strays by
 alert's level, when a loss is predicted again after an event that predicted
 none, and when separation is regained after a loss. A
 `loss` event marks the first cycle in which separation is lost
-(`Conflict.current_los`), and again each time it is lost anew within one
+(`ConflictSet.current_los`), and again each time it is lost anew within one
 alert; a loss of separation with no alert yet raises the alert, then emits
 `loss` in the same cycle.
 
@@ -33,6 +33,7 @@ an earlier run left open in the alerts file, see `JsonlSink`).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -40,10 +41,12 @@ import os
 import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
+
+import numpy as np
 
 from utm_predict.config import AlertLevel, Hysteresis
-from utm_predict.conflict import Conflict
+from utm_predict.conflict import ConflictSet
 from utm_predict.core import AircraftId
 
 log = logging.getLogger("utm_predict.alerts")
@@ -304,43 +307,84 @@ class LogSink(Sink):
 TIME_TO_LOS_MOVE_S = 5.0
 
 
+class _Figures(NamedTuple):
+    """What an event reports of its pair's conflict this cycle (`AlertEvent`): the probability within
+    the horizon of the event's level (the first level's for a cleared event)."""
+
+    probability: float
+    time_to_los_s: float
+    earliest_time_to_los_s: float
+    min_horizontal_m: float
+    min_vertical_m: float
+    current_los: bool
+
+
 class _Alert:
-    """The live episode of one pair."""
+    """The live episode of one pair: what its events repeat. Its figures of the moment are the
+    manager's arrays (`_Pairs`)."""
 
-    __slots__ = ("alert_id", "pair", "uas", "level", "conflict", "predictor", "classes", "below_since",
-                 "released_since", "reported_time_to_los_s", "reported_at", "in_loss")
+    __slots__ = ("alert_id", "pair", "classes", "level")
 
-    def __init__(self, alert_id: str, pair: tuple[AircraftId, AircraftId], level: int, conflict: Conflict,
-                 predictor: str, classes: tuple[str, str]) -> None:
+    def __init__(self, alert_id: str, pair: tuple[AircraftId, AircraftId], classes: tuple[str, str],
+                 level: int) -> None:
         self.alert_id = alert_id
         self.pair = pair
-        self.uas = conflict.uas_minima  # judged with the UAS levels
-        self.level = level  # index into the pair's levels
-        self.conflict: Conflict | None = conflict  # this cycle's; None when no loss is predicted
-        self.predictor = predictor
         self.classes = classes
-        self.below_since: float | None = None  # under the current level since
-        self.released_since: float | None = None  # under the clearing threshold (or absent) since
-        self.reported_time_to_los_s: float | None = None  # the figure of the last event, and its time
-        self.reported_at = 0.0
-        self.in_loss = conflict.current_los
+        self.level = level  # as last reported: every change of level is an event
 
-    def strayed(self, now: float) -> bool:
-        """Whether the time to loss now differs by TIME_TO_LOS_MOVE_S from the count-down of the one
-        last reported, or is predicted again after an event that predicted no loss.
 
-        A figure that goes is not reported by itself: a cycle or two without a losing sample pair
-        is the samples' noise, and a loss that stays unpredicted lowers the level or clears the
-        alert after `clear_after_s`, which is reported."""
-        if self.conflict is None:
-            return False
-        if self.reported_time_to_los_s is None:
-            return True
-        counted = max(0.0, self.reported_time_to_los_s - (now - self.reported_at))
-        return abs(self.conflict.time_to_los_s - counted) >= TIME_TO_LOS_MOVE_S
+@dataclass(frozen=True, kw_only=True)
+class _Pairs:
+    """Every pair with an alert or waiting to raise one, as arrays sorted by `key`.
+
+    key: the two aircraft's codes (`AlertManager._code_of`), the first's in the high 32 bits.
+    NaN is "none" in the time columns."""
+
+    key: np.ndarray  # int64
+    alerted: np.ndarray  # bool: an alert is live; else the pair meets the first level, waiting
+    qualifying_since: np.ndarray  # meets the first level since (pairs waiting to raise)
+    level: np.ndarray  # int64 index into the pair's levels
+    uas: np.ndarray  # bool: judged with the UAS levels
+    below_since: np.ndarray  # under the current level since
+    released_since: np.ndarray  # under the clearing threshold (or absent) since
+    reported_time_to_los_s: np.ndarray  # the figure of the last event (NaN: it predicted no loss), and its time
+    reported_at: np.ndarray
+    in_loss: np.ndarray  # bool
+    predictors: np.ndarray  # (M, 2) int64 codes of the two aircraft's predictors (`AlertManager._predictor_names`)
+
+    @classmethod
+    def none(cls) -> _Pairs:
+        no_floats = np.zeros(0)
+        return cls(key=np.zeros(0, dtype=np.int64), alerted=np.zeros(0, dtype=bool), qualifying_since=no_floats,
+                   level=np.zeros(0, dtype=np.int64), uas=np.zeros(0, dtype=bool), below_since=no_floats,
+                   released_since=no_floats, reported_time_to_los_s=no_floats, reported_at=no_floats,
+                   in_loss=np.zeros(0, dtype=bool), predictors=np.zeros((0, 2), dtype=np.int64))
+
+    def spread(self, at: np.ndarray, size: int) -> _Pairs:
+        """These rows at `at` of `size` rows; the other rows as a pair never seen."""
+        fills = {"key": 0, "alerted": False, "qualifying_since": np.nan, "level": 0, "uas": False,
+                 "below_since": np.nan, "released_since": np.nan, "reported_time_to_los_s": np.nan,
+                 "reported_at": 0.0, "in_loss": False, "predictors": 0}
+        columns = {}
+        for name, fill in fills.items():
+            values = getattr(self, name)
+            column = np.full((size, *values.shape[1:]), fill, dtype=values.dtype)
+            column[at] = values
+            columns[name] = column
+        return _Pairs(**columns)
+
+    def rows(self, keep: np.ndarray) -> _Pairs:
+        return _Pairs(**{f.name: getattr(self, f.name)[keep] for f in dataclasses.fields(self)})
+
+
+# Aircraft codes are compacted (the departed dropped) once this many were handed out and most are unused.
+CODES_COMPACTED_AT = 1 << 16
 
 
 class AlertManager:
+    """The alert lifecycle of every pair at once: each cycle's decisions are array operations over the
+    pairs of the cycle's `ConflictSet` and the pairs with live alerts; Python runs per event only."""
+
     def __init__(self, levels: tuple[AlertLevel, ...], levels_uas: tuple[AlertLevel, ...], hysteresis: Hysteresis,
                  sinks: list[Sink]) -> None:
         """levels: for pairs with a manned aircraft; levels_uas: for pairs judged on the UAS minima."""
@@ -352,30 +396,34 @@ class AlertManager:
         self.levels_uas = tuple(levels_uas)
         self.hysteresis = hysteresis
         self.sinks = list(sinks)
-        self._alerts: dict[tuple[AircraftId, AircraftId], _Alert] = {}
-        self._qualifying_since: dict[tuple[AircraftId, AircraftId], float] = {}  # pairs without an alert yet
+        self._pairs = _Pairs.none()
+        self._alerts: dict[int, _Alert] = {}  # by pair key
+        self._code_of: dict[AircraftId, int] = {}  # aircraft → its code in the pair keys
+        self._predictor_names: list[str] = []
+        self._predictor_code_of: dict[str, int] = {}
+        self._predictor_pair_names: dict[tuple[int, int], str] = {}
         self._started = False
 
     @property
     def active(self) -> dict[tuple[AircraftId, AircraftId], str]:
         """Pairs with a live alert → their level name."""
-        return {pair: self.levels[a.level].name for pair, a in self._alerts.items()}
+        return {a.pair: self.levels[a.level].name for a in self._alerts.values()}
 
     def levels_for(self, uas_minima: bool) -> tuple[AlertLevel, ...]:
         return self.levels_uas if uas_minima else self.levels
 
-    def level_of(self, conflict: Conflict) -> int:
-        """Index of the most severe level of its set the conflict meets, -1 for none."""
-        levels = self.levels_for(conflict.uas_minima)
-        if conflict.current_los:
-            return len(levels) - 1
-        for k in range(len(levels) - 1, -1, -1):
-            level = levels[k]
-            if conflict.probability_within(level.max_time_to_los_s) >= level.min_probability:
-                return k
-        return -1
+    def levels_of(self, conflicts: ConflictSet) -> np.ndarray:
+        """(L,) index of the most severe level of its set each conflict meets, -1 for none."""
+        uas = conflicts.uas_minima
+        target = np.full(len(conflicts), -1, dtype=np.int64)
+        for k, (level, level_uas) in enumerate(zip(self.levels, self.levels_uas)):
+            horizon = np.where(uas, level_uas.max_time_to_los_s, level.max_time_to_los_s)
+            target[conflicts.probability_within(horizon)
+                   >= np.where(uas, level_uas.min_probability, level.min_probability)] = k
+        target[conflicts.current_los] = len(self.levels) - 1
+        return target
 
-    def update(self, now: float, conflicts: list[Conflict],
+    def update(self, now: float, conflicts: ConflictSet,
                predictor_of: Callable[[AircraftId], str] | Mapping[AircraftId, str],
                class_of: Mapping[AircraftId, str] | None = None) -> list[AlertEvent]:
         """Advance every pair's alert to `now`; emits and returns the events, sorted by pair.
@@ -391,79 +439,199 @@ class AlertManager:
             for sink in self.sinks:
                 if hasattr(sink, "close_open_alerts"):
                     sink.close_open_alerts(now)
-        if not conflicts and not self._alerts and not self._qualifying_since:
+        if not len(conflicts) and not len(self._pairs.key):
             return []  # most cycles of a quiet sky: nothing to advance
         tracked = predictor_of if isinstance(predictor_of, Mapping) else None
         name_of = predictor_of.__getitem__ if isinstance(predictor_of, Mapping) else predictor_of
-        class_of = class_of or {}
-        current = {c.aircraft: c for c in conflicts}
+        keys, predictors = self._keys(conflicts, name_of)
+        # Every pair judged this cycle: this cycle's conflicts and the pairs the manager holds.
+        held = len(self._pairs.key)
+        union, inverse = np.unique(np.concatenate([self._pairs.key, keys]), return_inverse=True)
+        was = self._pairs.spread(inverse[:held], len(union))
+        row = np.full(len(union), -1, dtype=np.int64)
+        row[inverse[held:]] = np.arange(len(keys))
+        present = row >= 0
+
+        def this_cycle(values: np.ndarray, fill) -> np.ndarray:
+            """A column of the conflicts, over the union (`fill` for the pairs not in conflict now)."""
+            column = np.full((len(union), *values.shape[1:]), fill, dtype=values.dtype)
+            column[present] = values[row[present]]
+            return column
+
+        uas_now = conflicts.uas_minima
+        first, first_uas = self.levels[0], self.levels_uas[0]
+        p_first = conflicts.probability_within(np.where(uas_now, first_uas.max_time_to_los_s, first.max_time_to_los_s))
+        releasing = p_first < (np.where(uas_now, first_uas.min_probability, first.min_probability)
+                               * self.hysteresis.clear_probability_factor)
+        target = this_cycle(self.levels_of(conflicts), -1)
+        releasing = this_cycle(releasing, True)  # a pair not in conflict now is released
+        time_to_los = this_cycle(conflicts.time_to_los_s, np.nan)
+        current = this_cycle(conflicts.current_los, False)
+        uas = np.where(present, this_cycle(uas_now, False), was.uas)
+        predictors = np.where(present[:, None], this_cycle(predictors, 0), was.predictors)
         hold = self.hysteresis.clear_after_s
-        events = []
-        for pair in sorted(current.keys() | self._alerts.keys() | self._qualifying_since.keys()):
-            conflict = current.get(pair)
-            target = -1 if conflict is None else self.level_of(conflict)
-            alert = self._alerts.get(pair)
-            predictor = None if conflict is None else "+".join(sorted({name_of(pair[0]), name_of(pair[1])}))
-            if alert is None:
-                if target < 0:
-                    self._qualifying_since.pop(pair, None)
-                    continue
-                since = self._qualifying_since.setdefault(pair, now)
-                if conflict.current_los or now - since >= self.hysteresis.raise_after_s:
-                    del self._qualifying_since[pair]
-                    classes = (class_of.get(pair[0], "unknown"), class_of.get(pair[1], "unknown"))
-                    alert = _Alert(_alert_id(pair, now), pair, target, conflict, predictor, classes)
-                    self._alerts[pair] = alert
-                    self._emit(events, now, "raised", alert)
-                    if conflict.current_los:
-                        self._emit(events, now, "loss", alert)
-                continue
-            alert.conflict = conflict
-            if conflict is not None:
-                alert.predictor, alert.uas = predictor, conflict.uas_minima
-            first = self.levels_for(alert.uas)[0]
 
-            if conflict is None or (conflict.probability_within(first.max_time_to_los_s)
-                                    < first.min_probability * self.hysteresis.clear_probability_factor):
-                alert.released_since = now if alert.released_since is None else alert.released_since
-                if now - alert.released_since >= hold:
-                    del self._alerts[pair]
-                    lost = tracked is not None and not (pair[0] in tracked and pair[1] in tracked)
-                    self._emit(events, now, "cleared", alert, reason="aircraft lost" if lost else "resolved")
-                    continue
-            else:
-                alert.released_since = None
+        # Pairs without an alert: raised once they met the first level for raise_after_s, or lose separation now.
+        waiting = ~was.alerted & (target >= 0)
+        since = np.where(np.isnan(was.qualifying_since), now, was.qualifying_since)
+        raised = waiting & (current | (now - since >= self.hysteresis.raise_after_s))
+        qualifying = waiting & ~raised
+        # Pairs with an alert: cleared after clear_after_s under the clearing threshold or out of conflict.
+        release = was.alerted & releasing
+        released_since = np.where(release, np.where(np.isnan(was.released_since), now, was.released_since), np.nan)
+        cleared = release & (now - released_since >= hold)
+        live = was.alerted & ~cleared
+        # The level rises at once and falls after clear_after_s below it (to the first level at least).
+        rises = live & (target > was.level)
+        below_since = np.where(target >= was.level, np.nan,
+                               np.where(np.isnan(was.below_since), now, was.below_since))
+        lower = np.maximum(target, 0)
+        falls = live & (now - below_since >= hold) & (lower != was.level)
+        level = np.where(raised, target, np.where(rises, target, np.where(falls, lower, was.level)))
+        below_since = np.where(falls | raised, np.nan, below_since)
+        in_loss = present & current
+        new_loss = live & in_loss & ~was.in_loss
+        regained = live & was.in_loss & ~in_loss
+        # A loss reports the figures itself; a regained separation ends what the loss reported. A
+        # level held only by the hysteresis has no figures of its own to correct: the next event
+        # is its fall, or the pair meeting it again. See `_strayed`.
+        strayed = live & ~new_loss & (target >= level) & present & self._strayed(now, was, time_to_los)
+        updated = rises | falls | regained | strayed
+        reported = raised | (live & (updated | new_loss))
 
-            changed = False
-            if target >= alert.level:
-                alert.below_since = None
-                if target > alert.level:
-                    alert.level, changed = target, True
-            else:
-                alert.below_since = now if alert.below_since is None else alert.below_since
-                lower = max(target, 0)  # an alert that has not cleared holds at least the first level
-                if now - alert.below_since >= hold and lower != alert.level:
-                    alert.level, alert.below_since, changed = lower, None, True
-            in_loss = conflict is not None and conflict.current_los
-            new_loss, regained = in_loss and not alert.in_loss, alert.in_loss and not in_loss
-            alert.in_loss = in_loss
-            # A loss reports the figures itself; a regained separation ends what the loss reported. A
-            # level held only by the hysteresis has no figures of its own to correct: the next event
-            # is its fall, or the pair meeting it again.
-            strayed = not new_loss and target >= alert.level and alert.strayed(now)
-            if changed or regained or strayed:
-                self._emit(events, now, "updated", alert)
-            if new_loss:
-                self._emit(events, now, "loss", alert)
+        keep = raised | live | qualifying
+        self._pairs = _Pairs(
+            key=union, alerted=raised | live, qualifying_since=np.where(qualifying, since, np.nan), level=level,
+            uas=uas, below_since=below_since, released_since=np.where(raised, np.nan, released_since),
+            reported_time_to_los_s=np.where(reported, time_to_los, was.reported_time_to_los_s),
+            reported_at=np.where(reported, now, was.reported_at), in_loss=in_loss, predictors=predictors,
+        ).rows(keep)
+
+        events: list[AlertEvent] = []
+        emitting = np.flatnonzero(raised | cleared | updated | new_loss)
+        if len(emitting):
+            self._emit_all(events, now, conflicts, emitting, row[emitting], union[emitting], raised, cleared,
+                           updated, new_loss, level, uas, predictors, tracked, class_of or {})
+        self._compact_codes()
         return events
+
+    def _emit_all(self, events: list[AlertEvent], now: float, conflicts: ConflictSet, emitting: np.ndarray,
+                  rows: np.ndarray, keys: np.ndarray, raised: np.ndarray, cleared: np.ndarray, updated: np.ndarray,
+                  new_loss: np.ndarray, level: np.ndarray, uas: np.ndarray, predictors: np.ndarray,
+                  tracked: Mapping[AircraftId, str] | None, class_of: Mapping[AircraftId, str]) -> None:
+        """The events of the pairs at `emitting` (union positions; `rows` their rows in `conflicts`, -1 for
+        none), in pair order: their figures as arrays first, then one Python step per pair."""
+        raised, cleared, updated, new_loss = (m[emitting].tolist() for m in (raised, cleared, updated, new_loss))
+        level, uas = level[emitting], uas[emitting]
+        figures = self._figures(conflicts, rows, np.where(cleared, 0, level), uas)
+        aircraft, first, second = conflicts.ids, conflicts.first.tolist(), conflicts.second.tolist()
+        keys = keys.tolist()
+        pair_of = [(aircraft[first[r]], aircraft[second[r]]) if new else self._alerts[key].pair
+                   for r, key, new in zip(rows.tolist(), keys, raised)]
+        predictor_names = [self._predictor_name(a, b) for a, b in predictors[emitting].tolist()]
+        level_sets = [self.levels_for(u) for u in uas.tolist()]
+        level = level.tolist()
+        for n in sorted(range(len(emitting)), key=pair_of.__getitem__):
+            key, pair, predictor, levels = keys[n], pair_of[n], predictor_names[n], level_sets[n]
+            if raised[n]:
+                classes = (class_of.get(pair[0], "unknown"), class_of.get(pair[1], "unknown"))
+                alert = self._alerts[key] = _Alert(_alert_id(pair, now), pair, classes, level[n])
+                self._emit(events, now, "raised", alert, levels, predictor, figures[n])
+                if figures[n].current_los:
+                    self._emit(events, now, "loss", alert, levels, predictor, figures[n])
+            elif cleared[n]:
+                alert = self._alerts.pop(key)
+                lost = tracked is not None and not (pair[0] in tracked and pair[1] in tracked)
+                self._emit(events, now, "cleared", alert, levels, predictor, None if lost else figures[n],
+                           reason="aircraft lost" if lost else "resolved")
+            else:
+                alert = self._alerts[key]
+                alert.level = level[n]
+                if updated[n]:
+                    self._emit(events, now, "updated", alert, levels, predictor, figures[n])
+                if new_loss[n]:
+                    self._emit(events, now, "loss", alert, levels, predictor, figures[n])
+
+    def _figures(self, conflicts: ConflictSet, rows: np.ndarray, level: np.ndarray,
+                 uas: np.ndarray) -> list[_Figures | None]:
+        """Per row of `conflicts` (-1: the pair is not in conflict now, None) what its event reports, with
+        the probability within the horizon of `level` of the pair's set."""
+        now_in = rows >= 0
+        chosen = conflicts.take(rows[now_in])
+        horizons = np.array([[lv.max_time_to_los_s for lv in self.levels],
+                             [lv.max_time_to_los_s for lv in self.levels_uas]], dtype=float)
+        columns = zip(chosen.probability_within(horizons[uas[now_in].astype(int), level[now_in]]).tolist(),
+                      chosen.time_to_los_s.tolist(), chosen.earliest_time_to_los_s.tolist(),
+                      chosen.min_horizontal_m.tolist(), chosen.min_vertical_m.tolist(), chosen.current_los.tolist())
+        figures: list[_Figures | None] = [None] * len(rows)
+        for n, column in zip(np.flatnonzero(now_in).tolist(), columns):
+            figures[n] = _Figures(*column)
+        return figures
+
+    @staticmethod
+    def _strayed(now: float, was: _Pairs, time_to_los: np.ndarray) -> np.ndarray:
+        """Whether the time to loss now differs by TIME_TO_LOS_MOVE_S from the count-down of the one
+        last reported, or is predicted again after an event that predicted no loss (NaN now: no).
+
+        A figure that goes is not reported by itself: a cycle or two without a losing sample pair
+        is the samples' noise, and a loss that stays unpredicted lowers the level or clears the
+        alert after `clear_after_s`, which is reported."""
+        counted = np.maximum(0.0, was.reported_time_to_los_s - (now - was.reported_at))
+        return np.isnan(was.reported_time_to_los_s) | (np.abs(time_to_los - counted) >= TIME_TO_LOS_MOVE_S)
+
+    def _keys(self, conflicts: ConflictSet, name_of: Callable[[AircraftId], str]) -> tuple[np.ndarray, np.ndarray]:
+        """(L,) the conflicts' pair keys and (L, 2) their aircraft's predictor codes; Python per aircraft."""
+        in_pairs = np.unique(np.concatenate([conflicts.first, conflicts.second]))
+        code, predictor = np.zeros((2, len(conflicts.ids)), dtype=np.int64)
+        aircraft = [conflicts.ids[k] for k in in_pairs]
+        code[in_pairs] = [self._code_of.setdefault(a, len(self._code_of)) for a in aircraft]
+        predictor[in_pairs] = [self._predictor_code(name_of(a)) for a in aircraft]
+        keys = (code[conflicts.first] << 32) | code[conflicts.second]
+        return keys, np.column_stack([predictor[conflicts.first], predictor[conflicts.second]])
+
+    def _predictor_code(self, name: str) -> int:
+        code = self._predictor_code_of.get(name)
+        if code is None:
+            code = self._predictor_code_of[name] = len(self._predictor_names)
+            self._predictor_names.append(name)
+        return code
+
+    def _predictor_name(self, first: int, second: int) -> str:
+        """The pair's predictors, as an event names them: "gmrnet", "cv+gmrnet"."""
+        name = self._predictor_pair_names.get((first, second))
+        if name is None:
+            name = self._predictor_pair_names[first, second] = "+".join(
+                sorted({self._predictor_names[first], self._predictor_names[second]}))
+        return name
+
+    def _compact_codes(self) -> None:
+        """Drop the codes of aircraft in no held pair once most codes are, renumbering the rest in order
+        (so the keys keep their order); a long run sees aircraft without end."""
+        if len(self._code_of) < CODES_COMPACTED_AT:
+            return
+        key = self._pairs.key
+        live = np.unique(np.concatenate([key >> 32, key & 0xFFFFFFFF]))
+        if 2 * len(live) > len(self._code_of):
+            return
+        aircraft, codes = list(self._code_of), np.fromiter(self._code_of.values(), dtype=np.int64)
+        kept = np.flatnonzero(np.isin(codes, live))
+        self._code_of = dict(zip((aircraft[k] for k in kept), np.searchsorted(live, codes[kept]).tolist()))
+        renumbered = (np.searchsorted(live, key >> 32) << 32) | np.searchsorted(live, key & 0xFFFFFFFF)
+        self._alerts = {int(new): self._alerts[int(old)]
+                        for old, new in zip(key[self._pairs.alerted], renumbered[self._pairs.alerted])}
+        self._pairs = dataclasses.replace(self._pairs, key=renumbered)
 
     def clear_all(self, now: float) -> list[AlertEvent]:
         """Clear every live alert at once (a replay's message time jumped back: the recording they were
         about has ended); returns the events."""
         events = []
-        for pair in sorted(self._alerts):
-            self._emit(events, now, "cleared", self._alerts.pop(pair), reason="new recording")
-        self._qualifying_since.clear()
+        pairs = self._pairs
+        for key, alert in sorted(self._alerts.items(), key=lambda item: item[1].pair):
+            k = int(np.searchsorted(pairs.key, key))
+            self._emit(events, now, "cleared", alert, self.levels_for(bool(pairs.uas[k])),
+                       self._predictor_name(*pairs.predictors[k].tolist()), None, reason="new recording")
+        self._alerts.clear()
+        self._pairs = _Pairs.none()
         return events
 
     def close(self, now: float) -> None:
@@ -473,24 +641,21 @@ class AlertManager:
         for sink in self.sinks:
             sink.close()
 
-    def _emit(self, events: list[AlertEvent], now: float, kind: str, alert: _Alert,
-              reason: str | None = None) -> None:
-        """Hand the event to every sink as soon as it happens, and collect it (figures: AlertEvent)."""
-        levels = self.levels_for(alert.uas)
-        c = alert.conflict
+    def _emit(self, events: list[AlertEvent], now: float, kind: str, alert: _Alert, levels: tuple[AlertLevel, ...],
+              predictor: str, figures: _Figures | None, reason: str | None = None) -> None:
+        """Hand the event to every sink as soon as it happens, and collect it (figures: AlertEvent).
+
+        levels: the pair's set; figures: the pair's this cycle, None when no loss is predicted."""
         if kind == "cleared":
-            c = c if reason == "resolved" else None  # the last cycle's conflict no longer applies
-            probability = None if c is None else c.probability_within(levels[0].max_time_to_los_s)
             times = None, None
             current_los = False if reason == "resolved" else None
         else:
-            probability = None if c is None else c.probability_within(levels[alert.level].max_time_to_los_s)
-            times = (None, None) if c is None else (c.time_to_los_s, c.earliest_time_to_los_s)
-            current_los = c is not None and c.current_los
-            alert.reported_time_to_los_s, alert.reported_at = times[0], now
-        distances = (None, None) if c is None else (c.min_horizontal_m, c.min_vertical_m)
+            times = (None, None) if figures is None else (figures.time_to_los_s, figures.earliest_time_to_los_s)
+            current_los = figures is not None and figures.current_los
+        probability = None if figures is None else figures.probability
+        distances = (None, None) if figures is None else (figures.min_horizontal_m, figures.min_vertical_m)
         event = AlertEvent(now, kind, levels[alert.level].name, alert.pair, probability, *times, *distances,
-                           alert.predictor, current_los, alert.alert_id, alert.classes, reason)
+                           predictor, current_los, alert.alert_id, alert.classes, reason)
         for sink in self.sinks:
             sink.emit(event)
         events.append(event)

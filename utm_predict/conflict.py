@@ -8,8 +8,8 @@ lookahead), so the separation volume should be wider than the distance two
 aircraft close in one second.
 
 Each of the S_a x S_b sample pairs of two aircraft has a first second of loss
-(or none); a `Conflict` keeps them all, so that each alert level judges the
-share of sample pairs losing separation within its own horizon.
+(or none); a `ConflictSet` keeps them all, as one array over a cycle's pairs, so that
+each alert level judges the share of sample pairs losing separation within its own horizon.
 
 Broad phase: each aircraft's present position and samples over the lookahead
 span an axis-aligned box; only pairs whose boxes come within the widest
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import bisect
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,7 +43,7 @@ ITEMS_PER_PASS = 50_000
 
 @dataclass(frozen=True)
 class Conflict:
-    """A pair predicted to lose separation within the lookahead.
+    """One pair of a `ConflictSet`, as a record: what an alert event reports of it.
 
     first_loss_s:     sorted first second of loss (1 … lookahead) of every sample pair that
                       loses separation; all 0.0 for a loss of separation now.
@@ -84,6 +85,105 @@ class Conflict:
         return self.first_loss_s[0]
 
 
+@dataclass(frozen=True, kw_only=True, eq=False)
+class ConflictSet:
+    """One cycle's conflicts, as arrays over its L pairs, sorted by pair.
+
+    ids:              the cycle's aircraft, sorted; `first[n]`, `second[n]` index the two
+                      aircraft of pair n (first < second, so the pair reads sorted).
+    first_loss_s:     (L, S_a·S_b) the first second of loss of each sample pair, sorted along
+                      each row, inf for a sample pair that never loses separation; all 0.0 for
+                      a loss of separation now. Every row has at least one finite second.
+    min_horizontal_m, min_vertical_m: (L,) the distances at the closest approach.
+    current_los:      (L,) separation is lost now.
+    uas_minima:       (L,) judged on `separation_uas`, so alerted with the UAS alert levels.
+
+    Indexing or iterating gives `Conflict` records, one Python object per pair: for the few
+    pairs an alert event reports, not for a whole cycle.
+    """
+
+    ids: tuple[AircraftId, ...]
+    first: np.ndarray
+    second: np.ndarray
+    first_loss_s: np.ndarray
+    min_horizontal_m: np.ndarray
+    min_vertical_m: np.ndarray
+    current_los: np.ndarray
+    uas_minima: np.ndarray
+
+    @classmethod
+    def of(cls, conflicts: Sequence[Conflict]) -> ConflictSet:
+        """The set of these records (each pair once, all of one sample pair count), sorted by pair."""
+        if len({c.sample_pairs for c in conflicts}) > 1:
+            raise ValueError("the conflicts of one set compare the same number of sample pairs")
+        ids = tuple(sorted({a for c in conflicts for a in c.aircraft}))
+        index = {a: k for k, a in enumerate(ids)}
+        ordered = sorted(conflicts, key=lambda c: c.aircraft)
+        # No pairs: one column still, as every set has at least one sample pair.
+        first_loss = np.full((len(ordered), ordered[0].sample_pairs if ordered else 1), np.inf)
+        for row, c in zip(first_loss, ordered):
+            row[:len(c.first_loss_s)] = c.first_loss_s
+        return cls(ids=ids, first=np.array([index[c.aircraft[0]] for c in ordered], dtype=np.int64),
+                   second=np.array([index[c.aircraft[1]] for c in ordered], dtype=np.int64),
+                   first_loss_s=first_loss,
+                   min_horizontal_m=np.array([c.min_horizontal_m for c in ordered], dtype=float),
+                   min_vertical_m=np.array([c.min_vertical_m for c in ordered], dtype=float),
+                   current_los=np.array([c.current_los for c in ordered], dtype=bool),
+                   uas_minima=np.array([c.uas_minima for c in ordered], dtype=bool))
+
+    def take(self, rows: np.ndarray) -> ConflictSet:
+        """These rows of the set, in this order."""
+        return ConflictSet(ids=self.ids, first=self.first[rows], second=self.second[rows],
+                           first_loss_s=self.first_loss_s[rows], min_horizontal_m=self.min_horizontal_m[rows],
+                           min_vertical_m=self.min_vertical_m[rows], current_los=self.current_los[rows],
+                           uas_minima=self.uas_minima[rows])
+
+    def __len__(self) -> int:
+        return len(self.first)
+
+    def __getitem__(self, n: int) -> Conflict:
+        row = self.first_loss_s[n]
+        return Conflict((self.ids[self.first[n]], self.ids[self.second[n]]), tuple(row[np.isfinite(row)].tolist()),
+                        self.sample_pairs, float(self.min_horizontal_m[n]), float(self.min_vertical_m[n]),
+                        bool(self.current_los[n]), bool(self.uas_minima[n]))
+
+    def __iter__(self) -> Iterator[Conflict]:
+        return (self[n] for n in range(len(self)))
+
+    def __eq__(self, other: object) -> bool:
+        """The same pairs with the same figures, to the last bit."""
+        if not isinstance(other, ConflictSet):
+            return NotImplemented
+        return [self.ids[k] for k in self.first] == [other.ids[k] for k in other.first] \
+            and [self.ids[k] for k in self.second] == [other.ids[k] for k in other.second] \
+            and all(np.array_equal(getattr(self, name), getattr(other, name))
+                    for name in ("first_loss_s", "min_horizontal_m", "min_vertical_m", "current_los", "uas_minima"))
+
+    __hash__ = None  # arrays: no value hash
+
+    @property
+    def sample_pairs(self) -> int:
+        return self.first_loss_s.shape[1]
+
+    def probability_within(self, horizon_s: float | np.ndarray) -> np.ndarray:
+        """(L,) share of sample pairs whose first loss comes within `horizon_s` (one per pair, or one
+        for all); 1.0 now. The count over the row divided by the sample pairs, as `Conflict` divides."""
+        within = np.count_nonzero(self.first_loss_s <= np.reshape(horizon_s, (-1, 1)), axis=1)
+        return np.where(self.current_los, 1.0, within / self.sample_pairs)
+
+    @property
+    def time_to_los_s(self) -> np.ndarray:
+        """(L,) median first-loss second over the sample pairs that lose separation; 0.0 now."""
+        n = np.count_nonzero(np.isfinite(self.first_loss_s), axis=1)
+        rows = np.arange(len(n))
+        # For an odd count both middles are one second x, and (x + x) / 2 is x exactly.
+        return (self.first_loss_s[rows, (n - 1) // 2] + self.first_loss_s[rows, n // 2]) / 2
+
+    @property
+    def earliest_time_to_los_s(self) -> np.ndarray:
+        return self.first_loss_s[:, 0]
+
+
 class ConflictDetector:
     def __init__(self, rules: AirspaceRules, lookahead_s: float) -> None:
         self.rules = rules
@@ -99,8 +199,8 @@ class ConflictDetector:
         self.last_broad_s = self.last_narrow_s = 0.0
 
     def detect(self, ids: list[AircraftId], now_positions: np.ndarray, samples: np.ndarray, state: AirspaceState,
-               exempt: np.ndarray | None = None) -> list[Conflict]:
-        """Conflicts sorted by pair.
+               exempt: np.ndarray | None = None) -> ConflictSet:
+        """The pairs predicted to lose separation, sorted by pair.
 
         ids: A aircraft ids; now_positions: (A, 3) m ENU; samples: (A, S, ≥lookahead, 3)
         m ENU at t+1, t+2, … s; state: the aircraft's airspace facts (who is on the ground, manned);
@@ -118,7 +218,6 @@ class ConflictDetector:
         first, second = self._candidates(now, future, state, exempt)
         self.last_candidate_pairs = len(first)
         self.last_broad_s, started = time.perf_counter() - started, time.perf_counter()
-        conflicts = []
         s = future.shape[1]
         if len(first):
             # Once per cycle, not per pair: each aircraft's seconds in chunks and the boxes around them.
@@ -126,16 +225,14 @@ class ConflictDetector:
             sample_low, sample_high = _sample_boxes(future)
             boxes = (sample_low, sample_high, sample_low.min(axis=1), sample_high.max(axis=1))
         pairs_per_chunk = max(1, CHUNK_ELEMENTS // (s * s * future.shape[2]))
+        parts = []  # per chunk of pairs: (i, j, first_loss, min_h, min_v, current, uas) of its losing pairs
         for start in range(0, len(first), pairs_per_chunk):
             i, j = first[start:start + pairs_per_chunk], second[start:start + pairs_per_chunk]
             h_sep, v_sep = self.rules.minima(state, i, j)
             losing, first_loss, min_h, min_v, current = self._narrow(now, chunked, boxes, i, j, h_sep, v_sep)
-            uas = (self._uas_marker.minima(state, i[losing], j[losing])[0] == 2.0).tolist()
-            for n, k in enumerate(losing):
-                row = first_loss[n]
-                conflicts.append(Conflict(tuple(sorted((ids[i[k]], ids[j[k]]))), tuple(row[np.isfinite(row)].tolist()),
-                                          s * s, float(min_h[n]), float(min_v[n]), bool(current[n]), uas[n]))
-        conflicts.sort(key=lambda c: c.aircraft)
+            uas = self._uas_marker.minima(state, i[losing], j[losing])[0] == 2.0
+            parts.append((i[losing], j[losing], first_loss, min_h, min_v, current, uas))
+        conflicts = _conflict_set(ids, s * s, parts)
         self.last_narrow_s = time.perf_counter() - started
         return conflicts
 
@@ -231,6 +328,21 @@ class ConflictDetector:
         min_h = np.sqrt(np.where(later, h2_min, h2_now))
         min_v = np.sqrt(np.where(later, v2_min, v2_now))
         return losing, first_loss, min_h, min_v, current
+
+
+def _conflict_set(ids: list[AircraftId], sample_pairs: int, parts: list[tuple]) -> ConflictSet:
+    """The narrow phase's losing pairs, chunk by chunk, as one set indexed into the sorted ids."""
+    order = sorted(range(len(ids)), key=ids.__getitem__)
+    rank = np.empty(len(ids), dtype=np.int64)
+    rank[order] = np.arange(len(ids))
+    i, j, first_loss, min_h, min_v, current, uas = (np.concatenate(column) for column in zip(*parts)) if parts \
+        else (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, sample_pairs)),
+              np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool), np.zeros(0, dtype=bool))
+    a, b = np.minimum(rank[i], rank[j]), np.maximum(rank[i], rank[j])
+    by_pair = np.lexsort((b, a))
+    return ConflictSet(ids=tuple(ids[k] for k in order), first=a[by_pair], second=b[by_pair],
+                       first_loss_s=first_loss[by_pair], min_horizontal_m=min_h[by_pair],
+                       min_vertical_m=min_v[by_pair], current_los=current[by_pair], uas_minima=uas[by_pair])
 
 
 def _passes(chunked: np.ndarray, i: np.ndarray, j: np.ndarray, items: tuple):

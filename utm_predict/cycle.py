@@ -18,7 +18,7 @@ from utm_predict import geo
 from utm_predict.airspace import AirspaceRules, AirspaceState
 from utm_predict.alerts import AlertEvent, AlertManager, Sink
 from utm_predict.config import Config
-from utm_predict.conflict import Conflict, ConflictDetector
+from utm_predict.conflict import ConflictDetector, ConflictSet
 from utm_predict.core import AircraftId
 from utm_predict.predict.base import PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
@@ -94,13 +94,13 @@ class AlertPipeline:
         self.detection_key = (cfg.separation, cfg.separation_uas, cfg.lookahead_s)
         self.detection_slot = 0
 
-    def detect(self, prediction: CyclePrediction | None) -> list[Conflict]:
+    def detect(self, prediction: CyclePrediction | None) -> ConflictSet:
         if prediction is None:
-            return []
+            return ConflictSet.of([])
         return self.detector.detect(prediction.ids, prediction.positions_m, prediction.samples_m,
                                     prediction.airspace, prediction.pending)
 
-    def update(self, now: float, conflicts: list[Conflict], prediction: CyclePrediction | None) -> list[AlertEvent]:
+    def update(self, now: float, conflicts: ConflictSet, prediction: CyclePrediction | None) -> list[AlertEvent]:
         if prediction is None:
             events = self.alerts.update(now, conflicts, {})
         else:
