@@ -487,7 +487,7 @@ class AlertManager:
                                np.where(np.isnan(was.below_since), now, was.below_since))
         lower = np.maximum(target, 0)
         falls = live & (now - below_since >= hold) & (lower != was.level)
-        level = np.where(raised, target, np.where(rises, target, np.where(falls, lower, was.level)))
+        level = np.where(raised | rises, target, np.where(falls, lower, was.level))
         below_since = np.where(falls | raised, np.nan, below_since)
         in_loss = present & current
         new_loss = live & in_loss & ~was.in_loss
