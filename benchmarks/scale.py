@@ -221,11 +221,45 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
     used = daemon.cycle.predictions.most_common()
     print(f"  aircraft-cycles by predictor: {', '.join(f'{k} {v}' for k, v in used)}; "
           f"alerts raised {daemon.cycle.pipeline.events['raised']}", flush=True)
+    network = getattr(daemon.cycle.predictor.guarded.model, "net", None)
+    if network is not None:
+        per_cycle = sum(used_by == daemon.cycle.predictor.name for used_by in prediction.predictor_of.values())
+        tcn = tcn_limit(network, per_cycle)
+        print(f"  prediction: {per_cycle} aircraft through the network in the last cycle; its TCN {tcn['macs'] / 1e9:.2f} G "
+              f"multiply-adds, alone {tcn['tcn_s'] * 1000:.1f} ms ({tcn['macs'] / tcn['tcn_s'] / 1e9:.1f} G/s); "
+              f"bare matrix products of the same shapes {tcn['gemm_s'] * 1000:.1f} ms; TCN / matrix products "
+              f"{tcn['tcn_s'] / tcn['gemm_s']:.2f}", flush=True)
     median = np.median(np.array(stages[PAST_STEPS:]), axis=0)
     return (np.array(durations[PAST_STEPS:]), dict(zip(("predict", "broad", "narrow", "alerts"), median)),
             int(np.median(pairs[PAST_STEPS:])),
             dict(zip(("checks", "narrow_s", "brute_s", "brute_checks", "ratio", "proper_ratio"),
                      np.median(np.array(limits), axis=0))))
+
+
+def tcn_limit(network, n_aircraft: int, repeats: int = 5) -> dict[str, float]:
+    """The guide network's TCN on `n_aircraft` pasts: its multiply-adds, its time alone, and the time
+    of bare matrix products of the same shapes (each convolution as one GEMM over its taps), in
+    this process: the TCN's distance from its limit on this machine."""
+    import torch
+
+    convs = [m for m in network.tcn.modules() if isinstance(m, torch.nn.Conv1d)]
+    macs = sum(c.out_channels * c.in_channels * c.kernel_size[0] for c in convs) * PAST_STEPS * n_aircraft
+    x = torch.randn(n_aircraft, convs[0].in_channels, PAST_STEPS)
+    products = [(torch.randn(n_aircraft * PAST_STEPS, c.in_channels * c.kernel_size[0]),
+                 torch.randn(c.in_channels * c.kernel_size[0], c.out_channels)) for c in convs]
+
+    def best(run) -> float:
+        times = []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - started)
+        return float(np.median(times))
+
+    with torch.inference_mode():
+        tcn_s = best(lambda: network.tcn(x))
+        gemm_s = best(lambda: [a @ b for a, b in products])
+    return {"macs": macs, "tcn_s": tcn_s, "gemm_s": gemm_s}
 
 
 def rss_mib() -> float:
