@@ -271,6 +271,12 @@ def _view(browser) -> dict:
     return browser.execute_script("return window.utmView")
 
 
+def _three_aircraft_drawn(browser, port: int) -> dict:
+    """The page opened on the paused replay, once it has drawn its three aircraft: the view it drew."""
+    browser.get(f"http://127.0.0.1:{port}/")
+    return _wait(lambda: (v := _view(browser)) and len(v["aircraft"]) == 3 and v, 30, "three aircraft drawn")
+
+
 def _inside(box_x: float, box_y: float, view: dict) -> bool:
     return 0 <= box_x <= view["width"] and 0 <= box_y <= view["height"]
 
@@ -283,8 +289,7 @@ def test_the_view_fits_traffic_kilometres_away_zooms_and_fits_again(paused_repla
 
     browser = _browser()
     try:
-        browser.get(f"http://127.0.0.1:{paused_replay}/")
-        fitted = _wait(lambda: (v := _view(browser)) and len(v["aircraft"]) == 3 and v, 30, "three aircraft drawn")
+        fitted = _three_aircraft_drawn(browser, paused_replay)
         assert fitted["auto"]
         for drawn in fitted["aircraft"]:  # 10 km apart east to west, all on the canvas with their labels
             assert _inside(drawn["x"], drawn["y"], fitted), drawn
@@ -322,8 +327,7 @@ def test_the_view_fits_traffic_kilometres_away_zooms_and_fits_again(paused_repla
 def test_a_pair_whose_id_holds_a_bar_is_joined_and_both_drawn_in_alert(paused_replay) -> None:
     browser = _browser()
     try:
-        browser.get(f"http://127.0.0.1:{paused_replay}/")
-        drawn = _wait(lambda: (v := _view(browser)) and len(v["aircraft"]) == 3 and v, 30, "three aircraft drawn")
+        drawn = _three_aircraft_drawn(browser, paused_replay)
         assert [line["aircraft"] for line in drawn["alertLines"]] == [PAIR]
         colours = {a["id"]: a["colour"] for a in drawn["aircraft"]}
         assert colours[PAIR[0]] == colours[PAIR[1]] == "#ff4d4d" != colours["sys1"]
