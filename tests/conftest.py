@@ -91,3 +91,12 @@ def live_daemon():
         if daemon.process.poll() is None:
             daemon.process.kill()
             daemon.process.wait()
+
+
+@pytest.fixture
+def nats_server(tmp_path):
+    """A real nats-server with JetStream for one test (skips where none is installed)."""
+    from nats_server import NatsServer
+    server = NatsServer(tmp_path / "nats")
+    yield server
+    server.close()

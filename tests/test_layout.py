@@ -9,7 +9,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "utm_predict"
-FOLDERS = ("mavlink", "offline", "predict")
+FOLDERS = ("cluster", "mavlink", "offline", "predict")
 
 
 def _unit(module: str) -> str:

@@ -189,6 +189,16 @@ class RateCapsConfig(Settings):
     new_ids_burst: Number = Field(ge=1.0, description="aircraft ids a sender may introduce at once")
 
 
+class Cluster(Settings):
+    """Sharing one airspace between machines (`gateway`, `worker`, `alerts`); unused by `run`."""
+
+    max_speed_ms: Number = Field(gt=0.0, description="fastest traffic expected, m/s: sets each cell's halo")
+    resolution: Whole = Field(ge=0, le=15, description="H3 resolution of the airspace cells")
+    lease_s: Number = Field(ge=1.0, description="a worker's cell lease lapses this long after its last renewal, s")
+    rebuild_s: Number = Field(gt=0.0, description="input a worker replays to rebuild a cell's tracks it takes over, s")
+    stream_age_s: Number = Field(gt=0.0, description="how long the input stream keeps a message, s")
+
+
 class Web(Settings):
     port: Port | None = Field(description="TCP port of the live traffic page; null: none")
     bind: Text = Field(description="address the live page listens on")
@@ -245,6 +255,7 @@ class Config(Settings):
     web: Web = Field(description="the live traffic page")
     links: dict[Text, Link] = Field(description="by connection string: what a link may carry, how it is signed")
     rate_caps: RateCapsConfig = Field(description="messages a second a link and a sender may bring")
+    cluster: Cluster = Field(description="more than one machine on NATS JetStream")
 
     @field_validator("connect", mode="before")
     @classmethod

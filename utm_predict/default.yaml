@@ -268,3 +268,13 @@ metrics:
 web:
   port: null              # null: no page
   bind: "127.0.0.1"       # address to listen on; 0.0.0.0 exposes it to the network
+
+# More than one machine (`gateway`, `worker`, `alerts`; `run` and `replay` ignore it).
+cluster:
+  # Sets each cell's halo: 2 x 70 m/s x lookahead 120 s + the 610 m minimum = 17.4 km. Airspace
+  # with UAS only can use 10 m/s (3.0 km), so that a report belongs to fewer cells.
+  max_speed_ms: 70
+  resolution: 4             # H3 hexagons about 50 km across
+  lease_s: 5                # a dead worker's cells are taken over within this and one scan
+  rebuild_s: 60             # a taken-over cell's tracks are rebuilt from the last minute of input
+  stream_age_s: 600
