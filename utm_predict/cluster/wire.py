@@ -18,9 +18,18 @@ DEFAULT_URL = "nats://127.0.0.1:4222"
 IN_STREAM = "UTM_IN"
 ALERT_STREAM = "UTM_ALERTS"
 CELLS_BUCKET = "utm_cells"  # every cell the gateway has published to → when it first did
-LEASES_BUCKET = "utm_leases"  # cell → the worker holding it and the last cycle it completed
+LEASES_BUCKET = "utm_leases"  # cell → the worker holding it; lapses unless renewed
+PROGRESS_BUCKET = "utm_progress"  # cell → the last cycle whose alert events were all published
 NEW_CELL_SUBJECT = "utm.cells.new"
 WORKER_QUEUE = "utm-workers"
+
+
+# On a message of the alert stream: not an alert line but the end of a recording in that cell
+# (its value: the recording's last message time). The alert consumer writes no line for it.
+END_HEADER = "Utm-End"
+# The key JetStream deduplicates alert events on: the same event of the same pair at the same
+# second in the same cell, whichever worker publishes it.
+MSG_ID_HEADER = "Nats-Msg-Id"
 
 
 def in_subject(cell: str) -> str:
