@@ -45,3 +45,14 @@ def test_a_replay_runs_where_no_compiled_code_can_be_cached() -> None:
                           cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     assert done.stdout.splitlines()[-1] == "exit 0 torch False numba True", done.stderr
     assert "alerts: raised 1," in done.stderr, done.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("args", [["--help"], ["run", "--help"], ["gateway", "--help"], ["alerts", "--help"],
+                                  ["replay", TLOG, "--set", "predictor=cv", "--alerts", "-"]],
+                         ids=["help", "run-help", "gateway-help", "alerts-help", "cv-replay"])
+def test_only_the_cluster_commands_import_nats(args: list[str]) -> None:
+    probe = PROBE.replace("torch {'torch' in sys.modules} numba {'numba' in sys.modules}",
+                          "nats {'nats' in sys.modules}")
+    done = subprocess.run([sys.executable, "-c", probe, *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.stdout.splitlines()[-1] == "exit 0 nats False", done.stderr

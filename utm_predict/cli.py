@@ -76,6 +76,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--web-port", type=int, metavar="PORT",
                    help="serve the live traffic page at http://127.0.0.1:PORT/ (config: web.port, web.bind)")
 
+    p = sub.add_parser("gateway", help="publish MAVLink links (or a .tlog) to NATS JetStream by airspace cell, "
+                                       "for workers on other machines")
+    links = p.add_mutually_exclusive_group()
+    links.add_argument("--connect", action="append", metavar="URL",
+                       help="pymavlink connection string, as for run; repeat it for several links (config: connect)")
+    links.add_argument("--tlog", metavar="FILE", help="publish this recording on its message times instead, then "
+                                                      "an end marker to every cell it reached")
+    p.add_argument("--speed", type=float, metavar="X",
+                   help="with --tlog: X times the recorded pace (default: as fast as the server takes it)")
+    p.add_argument("--nats", metavar="URL", help="NATS server (default nats://127.0.0.1:4222)")
+    p.add_argument("--config", metavar="FILE", help="YAML file laid over the packaged defaults")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key (repeatable)")
+
+    p = sub.add_parser("alerts", help="write the cluster's alert events from NATS JetStream to one JSON-lines file")
+    p.add_argument("--nats", metavar="URL", help="NATS server (default nats://127.0.0.1:4222)")
+    p.add_argument("--out", required=True, metavar="FILE.jsonl", help="appended to; a restart goes on where it stopped")
+    p.add_argument("--durable", default="alerts-file", metavar="NAME",
+                   help="the consumer's durable name: one per file (default alerts-file)")
+    p.add_argument("--until-ended", action="store_true",
+                   help="exit once every cell has sent its end-of-recording marker (after gateway --tlog)")
+    p.add_argument("--config", metavar="FILE", help="YAML file laid over the packaged defaults (its cluster section)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key (repeatable)")
+
     p = sub.add_parser("score-alerts", help="detection rate, lead time and false alerts of an alerts file "
                                             "against the positions recorded in a .tlog")
     p.add_argument("--alerts", required=True, metavar="FILE", help="alerts JSON-lines file written by run or replay")
@@ -191,6 +216,19 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.command == "run":
             return daemon.run_live(cfg, record=args.record)
         return daemon.run_replay(cfg, args.tlog, realtime=args.realtime, speed=args.speed)
+    if args.command == "gateway":
+        if args.speed is not None and args.tlog is None:
+            raise ValueError("--speed goes with --tlog")
+        cfg = _configure(args)
+        from utm_predict.cluster import gateway, wire
+
+        return gateway.run(cfg, args.nats or wire.DEFAULT_URL, tlog=args.tlog, speed=args.speed)
+    if args.command == "alerts":
+        cfg = _configure(args)
+        from utm_predict.cluster import alerts_out, wire
+
+        return alerts_out.run(cfg.cluster, args.nats or wire.DEFAULT_URL, args.out, durable=args.durable,
+                              until_ended=args.until_ended)
     if args.command == "score-alerts":
         from utm_predict.offline import alert_quality
 

@@ -150,7 +150,7 @@ class RemoteIdDecoder:
         raise ValueError(f"not a Remote ID message this decoder reads: {kind}")
 
     def _basic_id(self, msg: mavlink.MAVLink_message) -> None:
-        key = _transmitter(msg)
+        key = transmitter(msg)
         uas_id = self._uas_id(msg.id_type, bytes(msg.uas_id), key)
         if uas_id is None:
             return
@@ -190,7 +190,7 @@ class RemoteIdDecoder:
         return uas_id
 
     def _location(self, msg: mavlink.MAVLink_message) -> RemoteIdReport | None:
-        key = _transmitter(msg)
+        key = transmitter(msg)
         problem = self._problem(msg)
         if problem is None and key not in self._transmitters:
             problem = "remote_id_no_basic_id", ""
@@ -271,7 +271,8 @@ def _velocity(direction: int, speed: int, climb: int) -> tuple[float, float, flo
     return speed * CM_S * math.sin(course), speed * CM_S * math.cos(course), up
 
 
-def _transmitter(msg: mavlink.MAVLink_message) -> tuple:
+def transmitter(msg: mavlink.MAVLink_message) -> tuple:
+    """The key a transmitter is known by: its id_or_mac when it sends one, else its system and component."""
     id_or_mac = bytes(msg.id_or_mac)
     if any(id_or_mac):
         return ("air", id_or_mac)
