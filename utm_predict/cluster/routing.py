@@ -17,8 +17,8 @@ gateway forwards is what `run` would have accepted, and a forged report fans out
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Hashable
 from dataclasses import dataclass
-from typing import Hashable
 
 from utm_predict.cluster.cells import Cells
 from utm_predict.cluster.wire import Envelope, Kind
