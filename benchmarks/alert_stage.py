@@ -4,8 +4,10 @@ Runs the dense scene of `scale.py` (every aircraft in the one terminal area, a s
 UAS) through the daemon's prediction and conflict detection once, keeping each cycle's
 `ConflictSet`; then feeds those same cycles to a fresh `AlertManager` and times each
 `update`. Prints the median and p99 of the update, the median pairs in conflict and the
-median events per cycle (the pairs that need Python work), after the first 11 s. The sets
-are kept in memory: N = 1000 for 40 cycles is a few tens of MiB.
+median events per cycle (the pairs that need Python work), after the first 11 s, and the
+first update alone: every pair in conflict is new to the fresh manager, so it raises them
+all at once (a daemon's first cycle over busy traffic). The sets are kept in memory:
+N = 1000 for 40 cycles is a few tens of MiB.
 
     python benchmarks/alert_stage.py [--data ../shared/data/trajair] [--size 1000] [--seconds 51] [--predictor cv]
 """
@@ -79,7 +81,7 @@ def main() -> int:
     print(f"N = {args.size} dense ({args.uas_share:.0%} UAS), predictor {cfg.predictor}, {len(cycles)} cycles: "
           f"alert update p50 {np.median(ms):.1f} ms, p99 {np.percentile(ms, 99):.1f} ms; "
           f"median {np.median([len(c[1]) for c in cycles]):.0f} pairs in conflict, "
-          f"{np.median(events):.0f} events per cycle")
+          f"{np.median(events):.0f} events per cycle; the first update {ms[0]:.1f} ms, {events[0]} events")
     return 0
 
 

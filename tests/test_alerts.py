@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 
@@ -288,3 +289,41 @@ def test_pairs_alerting_in_the_same_cycles_each_get_the_events_they_would_alone(
         kinds |= {e.event for e in expected}
     assert kinds == {"raised", "updated", "loss", "cleared"}
     assert together.active == {pair: level for manager in alone for pair, level in manager.active.items()}
+
+
+def test_a_cycle_s_events_come_in_pair_order_whatever_order_the_aircraft_were_first_seen_in() -> None:
+    """The pair seen first sorts between two seen later; it clears in the cycle they are raised in,
+    no longer in conflict (its aircraft are in none of that cycle's conflicts)."""
+    a, b, c, d, e, f = (AircraftId.adsb(0xA00000 + k) for k in range(6))
+    tracked = {x: "cv" for x in (a, b, c, d, e, f)}
+    manager = _manager()
+    manager.update(T0, ConflictSet.of([_record(0.7, pair=(c, d))]), tracked)
+    assert all(manager.update(T0 + k, NONE, tracked) == [] for k in range(1, 6))
+    events = manager.update(T0 + 6, ConflictSet.of([_record(0.7, pair=(e, f)), _record(0.7, pair=(a, b))]), tracked)
+    assert [(ev.event, ev.aircraft) for ev in events] == [("raised", (a, b)), ("cleared", (c, d)), ("raised", (e, f))]
+
+
+def test_clearing_every_alert_at_once_clears_them_in_pair_order() -> None:
+    a, b, e, f = (AircraftId.adsb(0xA00000 + k) for k in (0, 1, 4, 5))
+    tracked = {x: "cv" for x in (a, b, e, f)}
+    manager = _manager()
+    (raised_later,) = manager.update(T0, ConflictSet.of([_record(0.7, pair=(e, f))]), tracked)
+    (raised_first,) = manager.update(T0 + 1, ConflictSet.of([_record(0.7, 39.0, pair=(e, f)),
+                                                             _record(0.7, pair=(a, b))]), tracked)
+    cleared = manager.clear_all(T0 + 2)
+    assert [(ev.aircraft, ev.alert_id, ev.reason) for ev in cleared] == [
+        ((a, b), raised_first.alert_id, "new recording"), ((e, f), raised_later.alert_id, "new recording")]
+    assert manager.active == {}
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_an_update_leaves_the_garbage_collector_as_it_found_it(enabled: bool) -> None:
+    """Building a cycle's events holds the collector off; a program that turned it off keeps it off."""
+    was = gc.isenabled()
+    try:
+        gc.enable() if enabled else gc.disable()
+        events = _run(_manager(), [0.7, 0.7, None, None, None, None, None, None])
+        assert [kind for _, kind, _ in events] == ["raised", "cleared"]
+        assert gc.isenabled() == enabled
+    finally:
+        gc.enable() if was else gc.disable()

@@ -33,14 +33,18 @@ an earlier run left open in the alerts file, see `JsonlSink`).
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
+import gc
 import hashlib
 import json
 import logging
 import os
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
+from itertools import repeat
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -52,8 +56,7 @@ from utm_predict.core import AircraftId
 log = logging.getLogger("utm_predict.alerts")
 
 
-@dataclass(frozen=True)
-class AlertEvent:
+class AlertEvent(NamedTuple):
     """One alert event, with the pair's figures at `time` as they are, whatever the level.
 
     probability: the share of sample pairs losing separation within the horizon of the
@@ -72,6 +75,9 @@ class AlertEvent:
 
     classes: the two aircraft's classes, in the order of `aircraft`. reason: why a cleared
     alert cleared (None for the other events).
+
+    A named tuple: immutable, and built in a fraction of a frozen dataclass's time, which counts
+    in a cycle that raises thousands of alerts.
     """
 
     time: float  # message time, Unix s
@@ -306,31 +312,9 @@ class LogSink(Sink):
 # small beside the tens of seconds of notice the levels give.
 TIME_TO_LOS_MOVE_S = 5.0
 
-
-class _Figures(NamedTuple):
-    """What an event reports of its pair's conflict this cycle (`AlertEvent`): the probability within
-    the horizon of the event's level (the first level's for a cleared event)."""
-
-    probability: float
-    time_to_los_s: float
-    earliest_time_to_los_s: float
-    min_horizontal_m: float
-    min_vertical_m: float
-    current_los: bool
-
-
-class _Alert:
-    """The live episode of one pair: what its events repeat. Its figures of the moment are the
-    manager's arrays (`_Pairs`)."""
-
-    __slots__ = ("alert_id", "pair", "classes", "level")
-
-    def __init__(self, alert_id: str, pair: tuple[AircraftId, AircraftId], classes: tuple[str, str],
-                 level: int) -> None:
-        self.alert_id = alert_id
-        self.pair = pair
-        self.classes = classes
-        self.level = level  # as last reported: every change of level is an event
+# The event kinds, as codes into EVENT_KINDS while a cycle's events are built as columns.
+EVENT_KINDS = np.array(["raised", "updated", "loss", "cleared"], dtype=object)
+RAISED, UPDATED, LOSS, CLEARED = range(len(EVENT_KINDS))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -351,6 +335,8 @@ class _Pairs:
     reported_at: np.ndarray
     in_loss: np.ndarray  # bool
     predictors: np.ndarray  # (M, 2) int64 codes of the two aircraft's predictors (`AlertManager._predictor_names`)
+    alert_id: np.ndarray  # int64: the live alert's 32-bit id (`_alert_ids`)
+    classes: np.ndarray  # (M, 2) int64 codes of the two aircraft's classes when raised (`AlertManager._class_names`)
 
     @classmethod
     def none(cls) -> _Pairs:
@@ -358,13 +344,14 @@ class _Pairs:
         return cls(key=np.zeros(0, dtype=np.int64), alerted=np.zeros(0, dtype=bool), qualifying_since=no_floats,
                    level=np.zeros(0, dtype=np.int64), uas=np.zeros(0, dtype=bool), below_since=no_floats,
                    released_since=no_floats, reported_time_to_los_s=no_floats, reported_at=no_floats,
-                   in_loss=np.zeros(0, dtype=bool), predictors=np.zeros((0, 2), dtype=np.int64))
+                   in_loss=np.zeros(0, dtype=bool), predictors=np.zeros((0, 2), dtype=np.int64),
+                   alert_id=np.zeros(0, dtype=np.int64), classes=np.zeros((0, 2), dtype=np.int64))
 
     def spread(self, at: np.ndarray, size: int) -> _Pairs:
         """These rows at `at` of `size` rows; the other rows as a pair never seen."""
         fills = {"key": 0, "alerted": False, "qualifying_since": np.nan, "level": 0, "uas": False,
                  "below_since": np.nan, "released_since": np.nan, "reported_time_to_los_s": np.nan,
-                 "reported_at": 0.0, "in_loss": False, "predictors": 0}
+                 "reported_at": 0.0, "in_loss": False, "predictors": 0, "alert_id": 0, "classes": 0}
         columns = {}
         for name, fill in fills.items():
             values = getattr(self, name)
@@ -383,7 +370,9 @@ CODES_COMPACTED_AT = 1 << 16
 
 class AlertManager:
     """The alert lifecycle of every pair at once: each cycle's decisions are array operations over the
-    pairs of the cycle's `ConflictSet` and the pairs with live alerts; Python runs per event only."""
+    pairs of the cycle's `ConflictSet` and the pairs with live alerts, whose state is arrays too (no
+    Python object per alert: a long run holds tens of thousands, which every full garbage collection
+    would walk); Python runs per event only, to build the event itself."""
 
     def __init__(self, levels: tuple[AlertLevel, ...], levels_uas: tuple[AlertLevel, ...], hysteresis: Hysteresis,
                  sinks: list[Sink]) -> None:
@@ -397,8 +386,11 @@ class AlertManager:
         self.hysteresis = hysteresis
         self.sinks = list(sinks)
         self._pairs = _Pairs.none()
-        self._alerts: dict[int, _Alert] = {}  # by pair key
         self._code_of: dict[AircraftId, int] = {}  # aircraft → its code in the pair keys
+        self._aircraft: list[AircraftId] = []  # code → aircraft
+        self._class_names: list[str] = []
+        self._class_code_of: dict[str, int] = {}
+        self._class_pairs: dict[tuple[int, int], tuple[str, str]] = {}  # one tuple per class pair, shared by events
         self._predictor_names: list[str] = []
         self._predictor_code_of: dict[str, int] = {}
         self._predictor_pair_names: dict[tuple[int, int], str] = {}
@@ -407,7 +399,9 @@ class AlertManager:
     @property
     def active(self) -> dict[tuple[AircraftId, AircraftId], str]:
         """Pairs with a live alert → their level name."""
-        return {a.pair: self.levels[a.level].name for a in self._alerts.values()}
+        pairs = self._pairs
+        return dict(zip(self._pairs_of(pairs.key[pairs.alerted]),
+                        (self.levels[level].name for level in pairs.level[pairs.alerted].tolist())))
 
     def levels_for(self, uas_minima: bool) -> tuple[AlertLevel, ...]:
         return self.levels_uas if uas_minima else self.levels
@@ -499,74 +493,144 @@ class AlertManager:
         updated = rises | falls | regained | strayed
         reported = raised | (live & (updated | new_loss))
 
+        alert_id, classes = was.alert_id, was.classes
+        if raised.any():
+            alert_id, classes = alert_id.copy(), classes.copy()
+            new_first, new_second = conflicts.first[row[raised]], conflicts.second[row[raised]]
+            alert_id[raised] = _alert_ids(conflicts.ids, new_first, new_second, now)
+            classes[raised] = self._class_codes(conflicts.ids, new_first, new_second, class_of or {})
+
         keep = raised | live | qualifying
         self._pairs = _Pairs(
             key=union, alerted=raised | live, qualifying_since=np.where(qualifying, since, np.nan), level=level,
             uas=uas, below_since=below_since, released_since=np.where(raised, np.nan, released_since),
             reported_time_to_los_s=np.where(reported, time_to_los, was.reported_time_to_los_s),
             reported_at=np.where(reported, now, was.reported_at), in_loss=in_loss, predictors=predictors,
+            alert_id=alert_id, classes=classes,
         ).rows(keep)
 
-        events: list[AlertEvent] = []
         emitting = np.flatnonzero(raised | cleared | updated | new_loss)
-        if len(emitting):
-            self._emit_all(events, now, conflicts, emitting, row[emitting], union[emitting], raised, cleared,
-                           updated, new_loss, level, uas, predictors, tracked, class_of or {})
+        with _collection_deferred():
+            events = self._events(now, conflicts, union[emitting], row[emitting], *(
+                column[emitting] for column in (raised, cleared, updated, new_loss, level, uas, predictors, alert_id,
+                                                classes)), tracked) if len(emitting) else []
+        self._send(events)
         self._compact_codes()
         return events
 
-    def _emit_all(self, events: list[AlertEvent], now: float, conflicts: ConflictSet, emitting: np.ndarray,
-                  rows: np.ndarray, keys: np.ndarray, raised: np.ndarray, cleared: np.ndarray, updated: np.ndarray,
-                  new_loss: np.ndarray, level: np.ndarray, uas: np.ndarray, predictors: np.ndarray,
-                  tracked: Mapping[AircraftId, str] | None, class_of: Mapping[AircraftId, str]) -> None:
-        """The events of the pairs at `emitting` (union positions; `rows` their rows in `conflicts`, -1 for
-        none), in pair order: their figures as arrays first, then one Python step per pair."""
-        raised, cleared, updated, new_loss = (m[emitting].tolist() for m in (raised, cleared, updated, new_loss))
-        level, uas = level[emitting], uas[emitting]
-        figures = self._figures(conflicts, rows, np.where(cleared, 0, level), uas)
-        aircraft, first, second = conflicts.ids, conflicts.first.tolist(), conflicts.second.tolist()
-        keys = keys.tolist()
-        pair_of = [(aircraft[first[r]], aircraft[second[r]]) if new else self._alerts[key].pair
-                   for r, key, new in zip(rows.tolist(), keys, raised)]
-        predictor_names = [self._predictor_name(a, b) for a, b in predictors[emitting].tolist()]
-        level_sets = [self.levels_for(u) for u in uas.tolist()]
-        level = level.tolist()
-        for n in sorted(range(len(emitting)), key=pair_of.__getitem__):
-            key, pair, predictor, levels = keys[n], pair_of[n], predictor_names[n], level_sets[n]
-            if raised[n]:
-                classes = (class_of.get(pair[0], "unknown"), class_of.get(pair[1], "unknown"))
-                alert = self._alerts[key] = _Alert(_alert_id(pair, now), pair, classes, level[n])
-                self._emit(events, now, "raised", alert, levels, predictor, figures[n])
-                if figures[n].current_los:
-                    self._emit(events, now, "loss", alert, levels, predictor, figures[n])
-            elif cleared[n]:
-                alert = self._alerts.pop(key)
-                lost = tracked is not None and not (pair[0] in tracked and pair[1] in tracked)
-                self._emit(events, now, "cleared", alert, levels, predictor, None if lost else figures[n],
-                           reason="aircraft lost" if lost else "resolved")
-            else:
-                alert = self._alerts[key]
-                alert.level = level[n]
-                if updated[n]:
-                    self._emit(events, now, "updated", alert, levels, predictor, figures[n])
-                if new_loss[n]:
-                    self._emit(events, now, "loss", alert, levels, predictor, figures[n])
+    def _events(self, now: float, conflicts: ConflictSet, keys: np.ndarray, rows: np.ndarray, raised: np.ndarray,
+                cleared: np.ndarray, updated: np.ndarray, new_loss: np.ndarray, level: np.ndarray, uas: np.ndarray,
+                predictors: np.ndarray, alert_id: np.ndarray, classes: np.ndarray,
+                tracked: Mapping[AircraftId, str] | None) -> list[AlertEvent]:
+        """The events of these pairs (their keys, their rows in `conflicts`, -1 for none, and their columns
+        this cycle), sorted by pair: every field as a column over the events first, then one `AlertEvent`
+        per event.
 
-    def _figures(self, conflicts: ConflictSet, rows: np.ndarray, level: np.ndarray,
-                 uas: np.ndarray) -> list[_Figures | None]:
-        """Per row of `conflicts` (-1: the pair is not in conflict now, None) what its event reports, with
-        the probability within the horizon of `level` of the pair's set."""
-        now_in = rows >= 0
-        chosen = conflicts.take(rows[now_in])
+        A pair has one event (raised, cleared, updated or loss), or two: raised or updated, then loss.
+        A cleared pair one of whose aircraft is no longer tracked clears as `aircraft lost`."""
+        order = self._pair_order(keys, conflicts.ids)
+        keys, rows, raised, cleared, updated, new_loss, level, uas, predictors, alert_id, classes = (
+            column[order] for column in (keys, rows, raised, cleared, updated, new_loss, level, uas, predictors,
+                                         alert_id, classes))
+        pairs = self._pairs_of(keys)
+        lost = np.zeros(len(keys), dtype=bool)
+        if tracked is not None and cleared.any():
+            lost[cleared] = [not (pairs[n][0] in tracked and pairs[n][1] in tracked)
+                             for n in np.flatnonzero(cleared).tolist()]
+
+        # The pair's figures this cycle, None where it is not in conflict now; a cleared event reports the
+        # probability within the first level's horizon, no times, and nothing of an aircraft lost.
+        present = rows >= 0
+        chosen = conflicts.take(rows[present])
         horizons = np.array([[lv.max_time_to_los_s for lv in self.levels],
                              [lv.max_time_to_los_s for lv in self.levels_uas]], dtype=float)
-        columns = zip(chosen.probability_within(horizons[uas[now_in].astype(int), level[now_in]]).tolist(),
-                      chosen.time_to_los_s.tolist(), chosen.earliest_time_to_los_s.tolist(),
-                      chosen.min_horizontal_m.tolist(), chosen.min_vertical_m.tolist(), chosen.current_los.tolist())
-        figures: list[_Figures | None] = [None] * len(rows)
-        for n, column in zip(np.flatnonzero(now_in).tolist(), columns):
-            figures[n] = _Figures(*column)
-        return figures
+        in_loss = np.zeros(len(keys), dtype=bool)
+        in_loss[present] = chosen.current_los
+
+        def figure(values: np.ndarray, none_where: np.ndarray) -> np.ndarray:
+            column = np.full(len(keys), None, dtype=object)
+            column[present] = values
+            column[none_where] = None
+            return column
+
+        gone = cleared & lost
+        probability = figure(chosen.probability_within(
+            horizons[uas[present].astype(int), np.where(cleared, 0, level)[present]]), gone)
+        time_to_los = figure(chosen.time_to_los_s, cleared)
+        earliest = figure(chosen.earliest_time_to_los_s, cleared)
+        horizontal, vertical = figure(chosen.min_horizontal_m, gone), figure(chosen.min_vertical_m, gone)
+        current_los = np.array(in_loss, dtype=object)
+        current_los[cleared] = False
+        current_los[gone] = None
+        reason = np.full(len(keys), None, dtype=object)
+        reason[cleared] = "resolved"
+        reason[gone] = "aircraft lost"
+
+        # Each pair's first event, then its loss (of a raised pair losing separation now, or a loss anew).
+        kind = np.where(raised, RAISED, np.where(cleared, CLEARED, np.where(updated, UPDATED, LOSS)))
+        then_loss = (raised & in_loss) | (~raised & ~cleared & updated & new_loss)
+        kinds = np.column_stack([kind, np.where(then_loss, LOSS, -1)]).ravel()
+        at = np.repeat(np.arange(len(keys)), 2)[kinds >= 0]
+        names = np.array([lv.name for lv in self.levels], dtype=object)
+        predictor = _per_code_pair(predictors, self._predictor_name)
+        class_pair = _per_code_pair(classes, self._class_pair)
+        ids = np.array([f"{x:08x}" for x in alert_id.tolist()], dtype=object)
+        columns = (EVENT_KINDS[kinds[kinds >= 0]], names[level[at]], None, probability[at], time_to_los[at],
+                   earliest[at], horizontal[at], vertical[at], predictor[at], current_los[at], ids[at], class_pair[at],
+                   reason[at])
+        columns = tuple([pairs[n] for n in at.tolist()] if column is None else column.tolist() for column in columns)
+        return list(map(AlertEvent, repeat(now), *columns))
+
+    def _send(self, events: list[AlertEvent]) -> None:
+        """Hand the events to every sink, in order, each event to all sinks before the next."""
+        if self.sinks:
+            for event in events:
+                for sink in self.sinks:
+                    sink.emit(event)
+
+    def _pairs_of(self, keys: np.ndarray) -> list[tuple[AircraftId, AircraftId]]:
+        aircraft = self._aircraft
+        return list(zip([aircraft[c] for c in (keys >> 32).tolist()],
+                        [aircraft[c] for c in (keys & 0xFFFFFFFF).tolist()]))
+
+    def _pair_order(self, keys: np.ndarray, ids: tuple[AircraftId, ...]) -> np.ndarray:
+        """The order that sorts these pairs by their aircraft. The aircraft among `ids` (sorted: this
+        cycle's) take their place there; the few others are placed among them by bisection and sorted
+        among themselves."""
+        codes, inverse = np.unique(np.concatenate([keys >> 32, keys & 0xFFFFFFFF]), return_inverse=True)
+        position = {a: k for k, a in enumerate(ids)} if len(codes) else {}
+        aircraft = [self._aircraft[c] for c in codes.tolist()]
+        # An aircraft at position k ranks at 2k + 1; one that would be inserted before position k at 2k.
+        main = np.array([2 * position[a] + 1 if a in position else 2 * bisect.bisect_left(ids, a)
+                         for a in aircraft], dtype=np.int64)
+        tie = np.zeros(len(codes), dtype=np.int64)
+        others = [n for n, a in enumerate(aircraft) if a not in position]
+        tie[sorted(others, key=aircraft.__getitem__)] = np.arange(len(others))
+        rank = np.empty(len(codes), dtype=np.int64)
+        rank[np.lexsort((tie, main))] = np.arange(len(codes))
+        first, second = rank[inverse[:len(keys)]], rank[inverse[len(keys):]]
+        return np.lexsort((second, first))
+
+    def _class_codes(self, ids: tuple[AircraftId, ...], first: np.ndarray, second: np.ndarray,
+                     class_of: Mapping[AircraftId, str]) -> np.ndarray:
+        """(R, 2) the class codes of these pairs' aircraft (indices into `ids`); Python per aircraft."""
+        aircraft, inverse = np.unique(np.concatenate([first, second]), return_inverse=True)
+        codes = np.array([self._class_code(class_of.get(ids[k], "unknown")) for k in aircraft.tolist()],
+                         dtype=np.int64)[inverse]
+        return np.column_stack([codes[:len(first)], codes[len(first):]])
+
+    def _class_code(self, name: str) -> int:
+        code = self._class_code_of.get(name)
+        if code is None:
+            code = self._class_code_of[name] = len(self._class_names)
+            self._class_names.append(name)
+        return code
+
+    def _class_pair(self, first: int, second: int) -> tuple[str, str]:
+        pair = self._class_pairs.get((first, second))
+        if pair is None:
+            pair = self._class_pairs[first, second] = (self._class_names[first], self._class_names[second])
+        return pair
 
     @staticmethod
     def _strayed(now: float, was: _Pairs, time_to_los: np.ndarray) -> np.ndarray:
@@ -584,10 +648,17 @@ class AlertManager:
         in_pairs = np.unique(np.concatenate([conflicts.first, conflicts.second]))
         code, predictor = np.zeros((2, len(conflicts.ids)), dtype=np.int64)
         aircraft = [conflicts.ids[k] for k in in_pairs]
-        code[in_pairs] = [self._code_of.setdefault(a, len(self._code_of)) for a in aircraft]
+        code[in_pairs] = [self._code(a) for a in aircraft]
         predictor[in_pairs] = [self._predictor_code(name_of(a)) for a in aircraft]
         keys = (code[conflicts.first] << 32) | code[conflicts.second]
         return keys, np.column_stack([predictor[conflicts.first], predictor[conflicts.second]])
+
+    def _code(self, aircraft: AircraftId) -> int:
+        code = self._code_of.get(aircraft)
+        if code is None:
+            code = self._code_of[aircraft] = len(self._aircraft)
+            self._aircraft.append(aircraft)
+        return code
 
     def _predictor_code(self, name: str) -> int:
         code = self._predictor_code_of.get(name)
@@ -613,54 +684,64 @@ class AlertManager:
         live = np.unique(np.concatenate([key >> 32, key & 0xFFFFFFFF]))
         if 2 * len(live) > len(self._code_of):
             return
-        aircraft, codes = list(self._code_of), np.fromiter(self._code_of.values(), dtype=np.int64)
-        kept = np.flatnonzero(np.isin(codes, live))
-        self._code_of = dict(zip((aircraft[k] for k in kept), np.searchsorted(live, codes[kept]).tolist()))
+        self._aircraft = [self._aircraft[c] for c in live.tolist()]
+        self._code_of = {a: code for code, a in enumerate(self._aircraft)}
         renumbered = (np.searchsorted(live, key >> 32) << 32) | np.searchsorted(live, key & 0xFFFFFFFF)
-        self._alerts = {int(new): self._alerts[int(old)]
-                        for old, new in zip(key[self._pairs.alerted], renumbered[self._pairs.alerted])}
         self._pairs = dataclasses.replace(self._pairs, key=renumbered)
 
     def clear_all(self, now: float) -> list[AlertEvent]:
         """Clear every live alert at once (a replay's message time jumped back: the recording they were
         about has ended); returns the events."""
-        events = []
-        pairs = self._pairs
-        for key, alert in sorted(self._alerts.items(), key=lambda item: item[1].pair):
-            k = int(np.searchsorted(pairs.key, key))
-            self._emit(events, now, "cleared", alert, self.levels_for(bool(pairs.uas[k])),
-                       self._predictor_name(*pairs.predictors[k].tolist()), None, reason="new recording")
-        self._alerts.clear()
+        pairs = self._pairs.rows(self._pairs.alerted)
+        pairs = pairs.rows(self._pair_order(pairs.key, ()))
+        names = np.array([lv.name for lv in self.levels], dtype=object)
+        with _collection_deferred():
+            events = [AlertEvent(now, "cleared", level, pair, None, None, None, None, None, predictor, None,
+                                 f"{alert_id:08x}", classes, "new recording")
+                      for level, pair, predictor, alert_id, classes in zip(
+                          names[pairs.level].tolist(), self._pairs_of(pairs.key),
+                          _per_code_pair(pairs.predictors, self._predictor_name).tolist(), pairs.alert_id.tolist(),
+                          _per_code_pair(pairs.classes, self._class_pair).tolist())]
+        self._send(events)
         self._pairs = _Pairs.none()
         return events
 
     def close(self, now: float) -> None:
         """On shutdown: live alerts stay as last reported; the sinks are flushed and closed."""
-        if self._alerts:
-            log.info("shutting down at %.1f with %d alert(s) still raised", now, len(self._alerts))
+        if live := int(np.count_nonzero(self._pairs.alerted)):
+            log.info("shutting down at %.1f with %d alert(s) still raised", now, live)
         for sink in self.sinks:
             sink.close()
 
-    def _emit(self, events: list[AlertEvent], now: float, kind: str, alert: _Alert, levels: tuple[AlertLevel, ...],
-              predictor: str, figures: _Figures | None, reason: str | None = None) -> None:
-        """Hand the event to every sink as soon as it happens, and collect it (figures: AlertEvent).
 
-        levels: the pair's set; figures: the pair's this cycle, None when no loss is predicted."""
-        if kind == "cleared":
-            times = None, None
-            current_los = False if reason == "resolved" else None
-        else:
-            times = (None, None) if figures is None else (figures.time_to_los_s, figures.earliest_time_to_los_s)
-            current_los = figures is not None and figures.current_los
-        probability = None if figures is None else figures.probability
-        distances = (None, None) if figures is None else (figures.min_horizontal_m, figures.min_vertical_m)
-        event = AlertEvent(now, kind, levels[alert.level].name, alert.pair, probability, *times, *distances,
-                           predictor, current_los, alert.alert_id, alert.classes, reason)
-        for sink in self.sinks:
-            sink.emit(event)
-        events.append(event)
+def _per_code_pair(codes: np.ndarray, value_of: Callable[[int, int], object]) -> np.ndarray:
+    """(E,) object column: `value_of` each row of (E, 2) codes, called once per distinct row."""
+    distinct, inverse = np.unique((codes[:, 0] << 32) | codes[:, 1], return_inverse=True)
+    values = np.empty(len(distinct), dtype=object)
+    for n, key in enumerate(distinct.tolist()):  # element by element: a value may be a tuple
+        values[n] = value_of(key >> 32, key & 0xFFFFFFFF)
+    return values[inverse.ravel()]
 
 
-def _alert_id(pair: tuple[AircraftId, AircraftId], raised_at: float) -> str:
-    """Short id of one pair episode, the same on every replay of the same input."""
-    return hashlib.blake2s(f"{pair[0]}|{pair[1]}|{raised_at!r}".encode(), digest_size=4).hexdigest()
+@contextmanager
+def _collection_deferred() -> Iterator[None]:
+    """The cyclic garbage collector held off while a cycle's events are built. They all stay alive (and
+    hold no reference cycles), so a collection among them frees nothing and only moves them into older
+    generations, bringing on sooner the next full collection: tens of milliseconds in a process of this
+    size, paid in a cycle. Building thousands of events sets off a dozen collections otherwise."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _alert_ids(ids: tuple[AircraftId, ...], first: np.ndarray, second: np.ndarray, raised_at: float) -> np.ndarray:
+    """Short ids (32 bits, written as 8 hex digits) of pair episodes raised at `raised_at`, the same on
+    every replay of the same input."""
+    at = f"|{raised_at!r}"
+    text = {k: str(ids[k]) for k in np.unique(np.concatenate([first, second])).tolist()}
+    return np.array([int.from_bytes(hashlib.blake2s(f"{text[a]}|{text[b]}{at}".encode(), digest_size=4).digest(),
+                                    "big") for a, b in zip(first.tolist(), second.tolist())], dtype=np.int64)
