@@ -70,11 +70,20 @@ class TiledAirfields:
         self.name = guarded.name
 
     def predict(self, batch: PastBatch, complete: np.ndarray, classes, n_samples: int, rng: np.random.Generator):
+        local, offset = self.local(batch)
+        samples, used = self.guarded.predict(local, complete, classes, n_samples, rng)
+        samples += offset[:, None, None]
+        return samples, used
+
+    def by_model(self, batch: PastBatch, complete: np.ndarray, classes) -> np.ndarray:
+        return self.guarded.by_model(self.local(batch)[0], complete, classes)
+
+    @staticmethod
+    def local(batch: PastBatch) -> tuple[PastBatch, np.ndarray]:
+        """The batch shifted onto KBTP, and each aircraft's (A, 3) km shift."""
         offset = np.zeros((len(batch), 3))
         offset[:, :2] = np.round(batch.positions[:, -1, :2] / TILE_SPACING_KM) * TILE_SPACING_KM
-        local = PastBatch(batch.positions - offset[:, None], batch.wind, batch.scene)
-        samples, used = self.guarded.predict(local, complete, classes, n_samples, rng)
-        return samples + offset[:, None, None], used
+        return PastBatch(batch.positions - offset[:, None], batch.wind, batch.scene), offset
 
 
 @numba.njit(cache=True)
@@ -221,6 +230,10 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
     used = daemon.cycle.predictions.most_common()
     print(f"  aircraft-cycles by predictor: {', '.join(f'{k} {v}' for k, v in used)}; "
           f"alerts raised {daemon.cycle.pipeline.events['raised']}", flush=True)
+    reuse = daemon.cycle.scene_predictions
+    if reuse is not None:
+        print(f"  scene predictions: {reuse.scenes_predicted} fresh, {reuse.scenes_reused} reused "
+              f"(every {reuse.every} cycles at most; {reuse.aircraft_reused} aircraft-cycles reused)", flush=True)
     network = getattr(daemon.cycle.predictor.guarded.model, "net", None)
     if network is not None:
         per_cycle = sum(used_by == daemon.cycle.predictor.name for used_by in prediction.predictor_of.values())

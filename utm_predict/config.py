@@ -218,6 +218,15 @@ class Link(Settings):
         return self
 
 
+class Prediction(Settings):
+    repredict_every: Whole = Field(ge=1, le=4, description="cycles one learned prediction of a scene may serve, "
+                                                           "shifted by the seconds elapsed, before the scene is "
+                                                           "predicted afresh; 1: every scene every cycle")
+    stray_sigmas: Number = Field(gt=0.0, description="a reused scene is predicted afresh when a member is farther "
+                                                     "from its samples' mean than this many Kalman measurement "
+                                                     "noise sigmas (tracking), horizontally or vertically")
+
+
 class Config(Settings):
     reference: Reference = Field(description="the site: a runway threshold and its true heading")
     connect: tuple[Text, ...] = Field(min_length=1, description="MAVLink input: one connection string or a list")
@@ -245,6 +254,7 @@ class Config(Settings):
     web: Web = Field(description="the live traffic page")
     links: dict[Text, Link] = Field(description="by connection string: what a link may carry, how it is signed")
     rate_caps: RateCapsConfig = Field(description="messages a second a link and a sender may bring")
+    prediction: Prediction = Field(description="reuse of a scene's last learned prediction between cycles")
 
     @field_validator("connect", mode="before")
     @classmethod

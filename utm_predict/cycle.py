@@ -8,6 +8,7 @@ order (that is the Ingest stage's), nor of wall time (the daemon measures each c
 from __future__ import annotations
 
 import logging
+import zlib
 from collections import Counter
 from dataclasses import dataclass
 
@@ -20,7 +21,7 @@ from utm_predict.alerts import AlertEvent, AlertManager, Sink
 from utm_predict.config import Config
 from utm_predict.conflict import ConflictDetector, ConflictSet
 from utm_predict.core import AircraftId
-from utm_predict.predict.base import PastBatch, Predictor
+from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
 from utm_predict.predict.domain import GuardedPredictor
 from utm_predict.predict.registry import card_of
@@ -55,6 +56,136 @@ def scenes(now_km: np.ndarray) -> np.ndarray:
     occupied[cell[:, 0], cell[:, 1]] = True
     labels, _ = label(occupied, structure=np.ones((3, 3)))
     return labels[cell[:, 0], cell[:, 1]].astype(np.int64)
+
+
+def scene_phase(key: AircraftId) -> int:
+    """A scene's place in the re-prediction rota, from its smallest aircraft id: the same in every
+    process and every run (Python's own str hash is salted per process)."""
+    return zlib.crc32(str(key).encode())
+
+
+def is_due(now: float | np.ndarray, cycle_s: float, phase: np.ndarray, every: int) -> np.ndarray:
+    """(K,) bool: the scenes of these phases whose turn it is to be predicted afresh at `now` (the
+    cycle number, `now` in cycles rounded half to even as Python's round, plus the phase, is a
+    multiple of `every`)."""
+    return (np.rint(np.asarray(now) / cycle_s).astype(np.int64) + phase) % every == 0
+
+
+def shifted(samples: np.ndarray, elapsed_s: np.ndarray) -> np.ndarray:
+    """(R, S, 120, 3) futures predicted `elapsed_s` (R,) whole seconds ago → the same futures from
+    now: each sample moved on by its own seconds, its last seconds extended by its final velocity."""
+    t = np.arange(FUTURE_STEPS)[None, :] + elapsed_s[:, None]  # (R, 120): index into the old future
+    last = FUTURE_STEPS - 1
+    index = np.minimum(t, last)[:, None, :, None]
+    beyond = np.maximum(t - last, 0)[:, None, :, None]
+    final_velocity = (samples[:, :, last] - samples[:, :, last - 1])[:, :, None]
+    return np.take_along_axis(samples, index, axis=2) + beyond * final_velocity
+
+
+def strays(samples: np.ndarray, elapsed_s: np.ndarray, now_km: np.ndarray,
+           limit_km: tuple[float, float]) -> np.ndarray:
+    """(R,) bool: aircraft now farther from their samples' mean at this second than the
+    (horizontal, vertical) limit, km; samples (R, S, 120, 3) predicted `elapsed_s` (R,) ago."""
+    expected = samples[np.arange(len(samples)), :, elapsed_s - 1].mean(axis=1)  # (R, 3)
+    off = now_km - expected
+    return (np.hypot(off[:, 0], off[:, 1]) > limit_km[0]) | (np.abs(off[:, 2]) > limit_km[1])
+
+
+class ScenePredictions:
+    """The last prediction of each scene a learned model predicts, served again while it holds.
+
+    The model's unit of independence is the scene (its attention runs within one), so reuse is
+    decided per scene: a scene is predicted afresh when its turn in the rota comes (`is_due`), when
+    its members, a member's class or predictor changed since its last prediction, when a member
+    strays from the reused samples (`strays`), or when that prediction is older than the rota
+    allows; otherwise its members' samples are the last ones, `shifted`. Decisions depend on the
+    traffic alone, so every instance fed the same traffic takes the same ones."""
+
+    def __init__(self, every: int, cycle_s: float, stray_limit_km: tuple[float, float]) -> None:
+        self.every, self.cycle_s, self.stray_limit_km = every, cycle_s, stray_limit_km
+        self._row: dict[AircraftId, int] = {}
+        self._samples = np.zeros((0, 0, FUTURE_STEPS, 3))
+        self._scene = np.zeros(0, dtype=np.int64)  # a number per prediction made
+        self._scene_size = np.zeros(0, dtype=np.int64)
+        self._made_at = np.zeros(0)
+        self._class = np.zeros(0, dtype=object)
+        self._next_scene = 0
+        self.scenes_predicted = 0  # scene-predictions by the model, fresh
+        self.scenes_reused = 0
+        self.aircraft_reused = 0  # aircraft-cycles served from a reused prediction
+
+    def clear(self) -> None:
+        self.__init__(self.every, self.cycle_s, self.stray_limit_km)  # type: ignore[misc]
+
+    def predict(self, predictor: GuardedPredictor, snapshot: TrackSnapshot, batch: PastBatch, n_samples: int,
+                rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
+        """As `predictor.predict`, with the scenes whose last prediction holds served from it."""
+        now, ids = snapshot.time, snapshot.ids
+        classes = np.array([c.value for c in snapshot.classes], dtype=object)
+        learned = np.flatnonzero(predictor.by_model(batch, snapshot.complete, snapshot.classes))
+        labels, first, scene_of = np.unique(batch.scene[learned], return_index=True, return_inverse=True)
+        n_scenes = len(labels)
+
+        stored = np.array([self._row.get(ids[r], -1) for r in learned], dtype=np.int64)
+        known = stored >= 0
+        held = stored[known]
+        elapsed = np.zeros(len(learned), dtype=np.int64)
+        elapsed_s = now - self._made_at[held]
+        elapsed[known] = np.rint(elapsed_s)
+        fits = np.zeros(len(learned), dtype=bool)
+        fits[known] = ((np.abs(elapsed_s - elapsed[known]) < 1e-6) & (elapsed[known] >= 1)
+                       & (elapsed[known] < FUTURE_STEPS) & (elapsed_s <= (self.every - 1) * self.cycle_s + 1e-6)
+                       & (self._class[held] == classes[learned[known]]) & (self._samples.shape[1] == n_samples))
+        fitting = np.flatnonzero(fits)
+        if len(fitting):
+            fits[fitting] = ~strays(self._samples[stored[fitting]], elapsed[fitting],
+                                    batch.positions[learned[fitting], -1], self.stray_limit_km)
+        # A scene holds when every member fits, all from one earlier scene prediction of as many members.
+        last_scene = np.where(fits, self._scene[np.maximum(stored, 0)] if len(self._scene) else -1, -1)
+        lowest, highest = np.full(n_scenes, np.iinfo(np.int64).max), np.full(n_scenes, -1)
+        np.minimum.at(lowest, scene_of, last_scene)
+        np.maximum.at(highest, scene_of, last_scene)
+        size = np.bincount(scene_of, minlength=n_scenes)
+        then = self._scene_size[np.maximum(stored[first], 0)] if len(self._scene) else np.zeros(n_scenes, np.int64)
+        phase = np.array([scene_phase(ids[learned[f]]) for f in first], dtype=np.int64)
+        holds = (lowest == highest) & (lowest >= 0) & (then == size) & ~is_due(now, self.cycle_s, phase, self.every)
+
+        kept = holds[scene_of]
+        reused = learned[kept]
+        fresh = np.ones(len(ids), dtype=bool)
+        fresh[reused] = False
+        samples = np.empty((len(ids), n_samples, FUTURE_STEPS, 3))
+        used = [predictor.name] * len(ids)
+        if fresh.any():
+            rows = np.flatnonzero(fresh)
+            part = PastBatch(batch.positions[rows], batch.wind[rows], batch.scene[rows])
+            samples[rows], fresh_used = predictor.predict(part, snapshot.complete[rows],
+                                                          [snapshot.classes[r] for r in rows], n_samples, rng)
+            for r, name in zip(rows, fresh_used):
+                used[r] = name
+        if len(reused):
+            samples[reused] = shifted(self._samples[stored[kept]], elapsed[kept])
+        self.scenes_predicted += int(n_scenes - holds.sum())
+        self.scenes_reused += int(holds.sum())
+        self.aircraft_reused += len(reused)
+        self._remember(now, ids, learned, scene_of, size, kept, stored, samples, classes)
+        return samples, used
+
+    def _remember(self, now: float, ids: list[AircraftId], learned: np.ndarray, scene_of: np.ndarray,
+                  size: np.ndarray, kept: np.ndarray, stored: np.ndarray, samples: np.ndarray,
+                  classes: np.ndarray) -> None:
+        """Keep this cycle's learned predictions: the fresh ones as made now, the reused as they were."""
+        new_samples = samples[learned]
+        if kept.any():
+            new_samples[kept] = self._samples[stored[kept]]
+        scene = self._next_scene + scene_of
+        scene[kept] = self._scene[stored[kept]]
+        made_at = np.full(len(learned), now)
+        made_at[kept] = self._made_at[stored[kept]]
+        self._next_scene += len(size)
+        self._row = {ids[r]: i for i, r in enumerate(learned)}
+        self._samples, self._scene, self._scene_size = new_samples, scene, size[scene_of]
+        self._made_at, self._class = made_at, classes[learned]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -148,6 +279,11 @@ class Cycle:
         self.rng = np.random.default_rng(cfg.seed)
         self.n_samples = cfg.samples if self.predictor.model.stochastic else 1
         self.predictions: Counter[str] = Counter()  # aircraft-cycles predicted, by predictor
+        reuse = cfg.prediction.repredict_every
+        self.scene_predictions = (ScenePredictions(
+            reuse, cfg.cycle_s, (cfg.prediction.stray_sigmas * cfg.tracking.measurement_noise_horizontal_m / 1000.0,
+                                 cfg.prediction.stray_sigmas * cfg.tracking.measurement_noise_vertical_m / 1000.0))
+            if reuse > 1 and not isinstance(self.predictor.model, ConstantVelocityPredictor) else None)
 
     @property
     def pipelines(self) -> tuple[AlertPipeline, ...]:
@@ -170,8 +306,12 @@ class Cycle:
         past_km = self.frame_map.to_model(snapshot.positions)
         wind = np.broadcast_to(self.frame_map.velocity_to_model(wind_enu_ms), (len(snapshot.ids), past_km.shape[1], 2))
         batch = PastBatch(past_km, np.ascontiguousarray(wind), scenes(past_km[:, -1]))
-        samples_km, used = self.predictor.predict(batch, snapshot.complete, snapshot.classes, self.n_samples,
-                                                  self.rng)
+        if self.scene_predictions is None:
+            samples_km, used = self.predictor.predict(batch, snapshot.complete, snapshot.classes, self.n_samples,
+                                                      self.rng)
+        else:
+            samples_km, used = self.scene_predictions.predict(self.predictor, snapshot, batch, self.n_samples,
+                                                              self.rng)
         self.predictions.update(used)
         return CyclePrediction(
             ids=snapshot.ids, positions_m=snapshot.positions[:, -1], past_m=snapshot.positions,
@@ -195,7 +335,9 @@ class Cycle:
             sink.notice(record)
 
     def clear_all(self, now: float | None) -> None:
-        """The recording ended (message time went back): its alerts clear."""
+        """The recording ended (message time went back): its alerts and its predictions clear."""
+        if self.scene_predictions is not None:
+            self.scene_predictions.clear()
         for pipeline in self.pipelines:
             pipeline.count(pipeline.alerts.clear_all(now))
 

@@ -112,7 +112,7 @@ class GuardedPredictor:
         a = len(batch)
         if self.domain is None:
             return self.model.predict(batch, n_samples, rng), [self.model.name] * a
-        trusted = np.asarray(complete, bool) & self.domain.contains(batch.positions, classes)
+        trusted = self.by_model(batch, complete, classes)
         samples = np.empty((a, n_samples, FUTURE_STEPS, 3))
         if trusted.any():
             samples[trusted] = self.model.predict(_rows(batch, trusted), n_samples, rng)
@@ -120,6 +120,13 @@ class GuardedPredictor:
             # Deterministic: one straight line serves every sample.
             samples[~trusted] = self.fallback.predict(_rows(batch, ~trusted), 1, rng)
         return samples, [self.model.name if t else self.fallback.name for t in trusted]
+
+
+    def by_model(self, batch: PastBatch, complete: np.ndarray, classes: Sequence[AircraftClass]) -> np.ndarray:
+        """(A,) bool: the aircraft `predict` gives to the model, the others to the fallback."""
+        if self.domain is None:
+            return np.ones(len(batch), dtype=bool)
+        return np.asarray(complete, bool) & self.domain.contains(batch.positions, classes)
 
 
 def _rows(batch: PastBatch, mask: np.ndarray) -> PastBatch:
