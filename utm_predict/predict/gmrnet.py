@@ -76,11 +76,13 @@ class FastConditional:
 
     x = [shared, own]: `shared` (the past) is the same for all samples of one
     aircraft, `own` (the guide) differs per sample. With the shared dimensions
-    first, each whitener L_xx⁻¹ is lower triangular, so the whitened shared
-    rows depend on the past alone and are computed once per aircraft; per
-    sample only the guide block (dg × dg per component) is multiplied. The
-    chosen component's regression and conditional Cholesky factor are then
-    gathered per sample and applied as batched products.
+    first, each whitener L_xx⁻¹ = [[A, 0], [C, B]] is lower triangular, so
+    ||L_xx⁻¹ x − m||² = ||W s − m||² + ||B g||² + 2 gᵀ Bᵀ (C s − m_g) with W the
+    whitener's shared columns: the first term is a quadratic form in the past
+    alone, once per aircraft (in float64: it sums large terms that cancel),
+    and per sample only the guide's pairwise products and one cross product
+    are left. The chosen component's regression and conditional Cholesky
+    factor are then gathered per sample and applied as batched products.
     """
 
     def __init__(self, conditional, shared_dims: int, centre: np.ndarray) -> None:
@@ -93,17 +95,18 @@ class FastConditional:
         # Queries are centred (in float64 here, float32 at query time) so float32
         # never subtracts two large whitened values.
         self.centre = _tensor(centre)
-        self.shared_whitener = _tensor(w[:, :, :p].reshape(k * dx, p).T.copy())  # (p, K·dx)
-        own_block = w[:, p:, p:]  # (K, dg, dg): whitened own part = own_block @ own
-        # ||own_block @ own||² as one product: the pairwise products own_i own_j (i <= j) against
-        # each component's Gram matrix own_blockᵀ own_block, off-diagonal terms counted twice.
-        gram = np.einsum("kai,kaj->kij", own_block, own_block)
-        upper = np.triu_indices(self.dg)
-        twice = np.where(upper[0] == upper[1], 1.0, 2.0)
-        self.quadratic = _tensor((gram[:, upper[0], upper[1]] * twice).T.copy())  # (dg(dg+1)/2, K)
-        self.upper = tuple(torch.from_numpy(u) for u in upper)
-        self.own_block_t = _tensor(own_block.transpose(0, 2, 1).copy())  # (K, dg, dg)
-        self.whitened_mean = _tensor(conditional.whitened_mean - w @ centre)  # (K, dx)
+        whitened_mean = conditional.whitened_mean - w @ centre  # (K, dx), centred
+        shared_columns = w[:, :, :p]  # (K, dx, p)
+        # ||W s − m||² = sᵀ WᵀW s − 2 sᵀ Wᵀ m + ||m||², the quadratic as pairwise products of s.
+        self.shared_quadratic = _pairwise_form(shared_columns)  # (p(p+1)/2, K) float64
+        self.shared_linear = torch.from_numpy(-2.0 * np.einsum("kai,ka->ik", shared_columns, whitened_mean))
+        self.shared_constant = torch.from_numpy((whitened_mean ** 2).sum(1))
+        own_block = w[:, p:, p:]  # (K, dg, dg): B, whitened own part = B own
+        self.quadratic = _pairwise_form(own_block).float()  # (dg(dg+1)/2, K): ||B own||² from own's pairs
+        # Bᵀ (C s − m_g) = (BᵀC) s − Bᵀ m_g: the per-aircraft vector the guide is dotted with.
+        own_t = own_block.transpose(0, 2, 1)
+        self.cross_from_shared = _tensor((own_t @ w[:, p:, :p]).transpose(2, 0, 1).reshape(p, -1))  # (p, K·dg)
+        self.cross_offset = _tensor(np.einsum("kij,kj->ki", own_t, whitened_mean[:, p:]))  # (K, dg)
         self.log_norm = torch.as_tensor(conditional.log_norm, dtype=torch.float32)
         self.shared_regression = _tensor(conditional.regression[:, :, :p].reshape(-1, p).T.copy())  # (p, K·dy)
         self.own_regression = _tensor(conditional.regression[:, :, p:])  # (K, dy, dg)
@@ -117,16 +120,14 @@ class FastConditional:
     def posterior(self, shared: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
         """shared (A, p), own (A, S, dg) → (A, S, K) p(component | x); softmax is the log-sum-exp step."""
         shared, own = self.centred(shared, own)
-        a, s = own.shape[:2]
-        white_shared = (shared @ self.shared_whitener).view(a, self.k, -1) - self.whitened_mean
-        past_only = (white_shared[:, :, :self.p] ** 2).sum(-1)  # (A, K)
-        # ||B own + c||² = ownᵀ BᵀB own + 2 ownᵀ Bᵀ c + ||c||², per component, without the
-        # (A, S, K, dg) whitened tensor: the quadratic term is one product of pairwise features.
-        c = white_shared[:, :, self.p:]  # (A, K, dg)
-        pairs = own[..., self.upper[0]] * own[..., self.upper[1]]  # (A, S, dg(dg+1)/2)
-        quadratic = pairs @ self.quadratic  # (A, S, K)
-        cross = own @ torch.einsum("kij,akj->aik", self.own_block_t, c)  # (A, S, K)
-        distance = past_only[:, None] + quadratic + 2.0 * cross + (c ** 2).sum(-1)[:, None]
+        a = own.shape[0]
+        wide = shared.double()
+        from_shared = (_pairs(wide) @ self.shared_quadratic + wide @ self.shared_linear
+                       + self.shared_constant).float()  # (A, K)
+        towards = (shared @ self.cross_from_shared).view(a, self.k, self.dg) - self.cross_offset  # (A, K, dg)
+        quadratic = _pairs(own) @ self.quadratic  # (A, S, K)
+        cross = own @ towards.transpose(1, 2)  # (A, S, K)
+        distance = from_shared[:, None] + quadratic + 2.0 * cross
         return torch.softmax(self.log_norm - 0.5 * distance, dim=-1)
 
     def sample_one(self, shared: torch.Tensor, own: torch.Tensor, uniform: torch.Tensor,
@@ -141,6 +142,21 @@ class FastConditional:
         mean = (self.y_offset[component] + torch.gather(from_past, 1, component[..., None].expand(a, s, self.dy))
                 + (self.own_regression[component] @ own[..., None]).squeeze(-1))
         return mean + (self.chol[component] @ noise[..., None]).squeeze(-1)
+
+
+def _pairwise_form(factor: np.ndarray) -> torch.Tensor:
+    """(K, r, d) factors F → (d(d+1)/2, K) float64: ||F v||² per component as one product of v's
+    pairwise products (`_pairs`) against FᵀF, off-diagonal terms counted twice."""
+    gram = np.einsum("kai,kaj->kij", factor, factor)
+    upper = np.triu_indices(factor.shape[2])
+    twice = np.where(upper[0] == upper[1], 1.0, 2.0)
+    return torch.from_numpy((gram[:, upper[0], upper[1]] * twice).T.copy())
+
+
+def _pairs(v: torch.Tensor) -> torch.Tensor:
+    """(..., d) → (..., d(d+1)/2) products v_i v_j for i ≤ j in row-major order (np.triu_indices'):
+    one slice product per i, much faster than gathering both factors by index."""
+    return torch.cat([v[..., i:i + 1] * v[..., i:] for i in range(v.shape[-1])], dim=-1)
 
 
 class TrajAirNetPredictor:
