@@ -98,11 +98,19 @@ class ScenePredictions:
     decided per scene: a scene is predicted afresh when its turn in the rota comes (`is_due`), when
     its members, a member's class or predictor changed since its last prediction, when a member
     strays from the reused samples (`strays`), or when that prediction is older than the rota
-    allows; otherwise its members' samples are the last ones, `shifted`. Decisions depend on the
-    traffic alone, so every instance fed the same traffic takes the same ones."""
+    allows; otherwise its members' samples are the last ones, `shifted`. The rota follows from the
+    traffic alone (the smallest id among the scene's members the model predicts), so instances
+    sharing the traffic predict a scene at the same cycles."""
 
     def __init__(self, every: int, cycle_s: float, stray_limit_km: tuple[float, float]) -> None:
         self.every, self.cycle_s, self.stray_limit_km = every, cycle_s, stray_limit_km
+        self.clear()
+        self.scenes_predicted = 0  # scene-predictions by the model, fresh
+        self.scenes_reused = 0
+        self.aircraft_reused = 0  # aircraft-cycles served from a reused prediction
+
+    def clear(self) -> None:
+        """Forget every prediction held (the recording ended)."""
         self._row: dict[AircraftId, int] = {}
         self._samples = np.zeros((0, 0, FUTURE_STEPS, 3))
         self._scene = np.zeros(0, dtype=np.int64)  # a number per prediction made
@@ -110,12 +118,6 @@ class ScenePredictions:
         self._made_at = np.zeros(0)
         self._class = np.zeros(0, dtype=object)
         self._next_scene = 0
-        self.scenes_predicted = 0  # scene-predictions by the model, fresh
-        self.scenes_reused = 0
-        self.aircraft_reused = 0  # aircraft-cycles served from a reused prediction
-
-    def clear(self) -> None:
-        self.__init__(self.every, self.cycle_s, self.stray_limit_km)  # type: ignore[misc]
 
     def predict(self, predictor: GuardedPredictor, snapshot: TrackSnapshot, batch: PastBatch, n_samples: int,
                 rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
