@@ -10,8 +10,9 @@ import pytest
 
 from utm_predict import config
 from utm_predict.core import AircraftClass, AircraftId, Observation
-from utm_predict.cycle import PastBatch, is_due, scene_phase, scenes, shifted
+from utm_predict.cycle import is_due, scene_phase, scenes, shifted
 from utm_predict.daemon import Daemon
+from utm_predict.predict.base import PastBatch
 from utm_predict.predict.registry import load_predictor
 
 START = 1_767_225_600.0
