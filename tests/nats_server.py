@@ -12,7 +12,7 @@ import pytest
 
 
 class NatsServer:
-    def __init__(self, store: Path) -> None:
+    def __init__(self, store: Path, monitor_port: int | None = None) -> None:
         binary = shutil.which("nats-server") or ("/usr/sbin/nats-server" if Path("/usr/sbin/nats-server").exists() else None)
         if binary is None:
             pytest.skip("nats-server is not installed (Debian: apt-get install nats-server); the cluster tests need a real one")
@@ -20,7 +20,9 @@ class NatsServer:
             s.bind(("127.0.0.1", 0))
             self.port = s.getsockname()[1]
         self.url = f"nats://127.0.0.1:{self.port}"
-        self.process = subprocess.Popen([binary, "-js", "-a", "127.0.0.1", "-p", str(self.port), "-sd", str(store)],
+        monitor = ["-m", str(monitor_port)] if monitor_port is not None else []
+        self.process = subprocess.Popen([binary, "-js", "-a", "127.0.0.1", "-p", str(self.port), "-sd", str(store),
+                                         *monitor],
                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
