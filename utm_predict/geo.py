@@ -194,9 +194,16 @@ class FrameMap:
 
     def to_enu(self, model_km: np.ndarray) -> np.ndarray:
         model_km = np.asarray(model_km, dtype=float)
-        en = (model_km[..., :2] - self.offset_km) @ np.linalg.inv(self.horizontal).T
-        up = model_km[..., 2:3] * 1000.0 - self.elevation_m
-        return np.concatenate([en, up], axis=-1)
+        # Written in place: every sample of every aircraft passes here each cycle.
+        enu = np.empty_like(model_km)
+        np.matmul(model_km[..., :2] - self.offset_km, self._inverse.T, out=enu[..., :2])
+        np.multiply(model_km[..., 2], 1000.0, out=enu[..., 2])
+        enu[..., 2] -= self.elevation_m
+        return enu
+
+    @cached_property
+    def _inverse(self) -> np.ndarray:
+        return np.linalg.inv(self.horizontal)
 
     def velocity_to_model(self, vel_enu_ms: np.ndarray) -> np.ndarray:
         """Horizontal velocity (…, 2) m/s in ENU → (…, 2) m/s along the model axes."""
