@@ -28,9 +28,10 @@ print(f"exit {status} torch {'torch' in sys.modules} numba {'numba' in sys.modul
 @pytest.mark.parametrize(("args", "status", "numba"), [
     (["--help"], 0, False),
     (["run", "--help"], 0, False),
+    (["worker", "--help"], 0, False),
     (["replay", TLOG, "--set", "samples=-1"], 2, False),
     (["replay", TLOG, "--set", "predictor=cv", "--alerts", "-"], 0, True),
-], ids=["help", "run-help", "config-error", "cv-replay"])
+], ids=["help", "run-help", "worker-help", "config-error", "cv-replay"])
 def test_the_command_imports_no_torch(args: list[str], status: int, numba: bool) -> None:
     done = subprocess.run([sys.executable, "-c", PROBE, *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
@@ -45,3 +46,14 @@ def test_a_replay_runs_where_no_compiled_code_can_be_cached() -> None:
                           cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     assert done.stdout.splitlines()[-1] == "exit 0 torch False numba True", done.stderr
     assert "alerts: raised 1," in done.stderr, done.stderr
+
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("args", [["--help"], ["run", "--help"], ["worker", "--help"]],
+                         ids=["help", "run-help", "worker-help"])
+def test_help_imports_no_nats(args: list[str]) -> None:
+    """The cluster's NATS client is loaded only by a cluster command that runs."""
+    probe = PROBE.replace("torch {'torch' in sys.modules} numba {'numba' in sys.modules}", "nats {'nats' in sys.modules}")
+    done = subprocess.run([sys.executable, "-c", probe, *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.stdout.splitlines()[-1] == "exit 0 nats False", done.stderr

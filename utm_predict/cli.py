@@ -76,6 +76,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--web-port", type=int, metavar="PORT",
                    help="serve the live traffic page at http://127.0.0.1:PORT/ (config: web.port, web.bind)")
 
+    p = sub.add_parser("worker", help="take airspace cells by lease on NATS JetStream and alert for them "
+                                      "(more than one machine)")
+    p.add_argument("--nats", default=None, metavar="URL", help="NATS server (default nats://127.0.0.1:4222)")
+    p.add_argument("--config", metavar="FILE", help="YAML file laid over the packaged defaults (the cluster "
+                                                    "section the same as the gateway's)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key (repeatable)")
+    p.add_argument("--name", metavar="NAME", help="this worker's name in its leases (default: host-pid)")
+
     p = sub.add_parser("score-alerts", help="detection rate, lead time and false alerts of an alerts file "
                                             "against the positions recorded in a .tlog")
     p.add_argument("--alerts", required=True, metavar="FILE", help="alerts JSON-lines file written by run or replay")
@@ -191,6 +200,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.command == "run":
             return daemon.run_live(cfg, record=args.record)
         return daemon.run_replay(cfg, args.tlog, realtime=args.realtime, speed=args.speed)
+    if args.command == "worker":
+        cfg = _configure(args)
+        from utm_predict.cluster import wire, worker
+
+        return worker.run(cfg, args.nats or wire.DEFAULT_URL, args.name)
     if args.command == "score-alerts":
         from utm_predict.offline import alert_quality
 
