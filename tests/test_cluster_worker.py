@@ -26,14 +26,20 @@ pytest.importorskip("h3")
 from nats.js.api import ConsumerConfig, DeliverPolicy  # noqa: E402
 from nats.js.errors import NoKeysError  # noqa: E402
 
-from utm_predict import config  # noqa: E402
+import h3  # noqa: E402
+import numpy as np  # noqa: E402
+
+from utm_predict import config, geo  # noqa: E402
+from utm_predict.airspace import AirspaceState  # noqa: E402
+from utm_predict.alerts import AlertEvent  # noqa: E402
 from utm_predict.cluster import bus, wire  # noqa: E402
 from utm_predict.cluster.cells import Cells  # noqa: E402
+from utm_predict.cluster.worker import CellPublisher, Counts  # noqa: E402
+from utm_predict.core import AircraftId  # noqa: E402
+from utm_predict.cycle import CyclePrediction, CycleResult  # noqa: E402
 from utm_predict.ingest import Ingest  # noqa: E402
 from utm_predict.mavlink.source import open_source  # noqa: E402
 from utm_predict.rejects import Rejects  # noqa: E402
-
-pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 TLOG = ROOT / "replay_logs" / "encounter_7days1_g24.tlog"
@@ -195,6 +201,7 @@ async def progress_times(url: str) -> dict[str, float]:
     return times
 
 
+@pytest.mark.slow
 def test_a_worker_publishes_the_replays_alerts_of_a_recording_over_two_cells(nats_server, start_worker, tmp_path):
     expected = _replayed(tmp_path)
     worker = start_worker("w1")
@@ -208,6 +215,7 @@ def test_a_worker_publishes_the_replays_alerts_of_a_recording_over_two_cells(nat
     assert asyncio.run(lease_holders(nats_server.url)) == {}, "a stopped worker releases its leases"
 
 
+@pytest.mark.slow
 def test_a_killed_workers_cells_are_leased_again_within_the_lease_and_a_scan(nats_server, start_worker):
     workers = {name: start_worker(name) for name in ("wa", "wb")}
 
@@ -251,6 +259,7 @@ def test_a_killed_workers_cells_are_leased_again_within_the_lease_and_a_scan(nat
     assert workers[survivor].stop() == 0
 
 
+@pytest.mark.slow
 def test_an_unreadable_envelope_is_skipped_and_counted_and_the_worker_goes_on(nats_server, start_worker):
     worker = start_worker("w1")
     cell = Cells.from_config(_cfg()).home(40.7766, -79.951)
@@ -273,6 +282,7 @@ def test_an_unreadable_envelope_is_skipped_and_counted_and_the_worker_goes_on(na
     assert "stopped: cells held 0, messages 5, skipped 3," in worker.log, worker.log
 
 
+@pytest.mark.slow
 def test_cells_taken_over_midway_publish_each_alert_of_the_replay_once(nats_server, start_worker, tmp_path):
     expected = _replayed(tmp_path)
     routed = route(TLOG)
@@ -301,3 +311,49 @@ def test_cells_taken_over_midway_publish_each_alert_of_the_replay_once(nats_serv
     assert second.stop() == 0
     suppressed = int(second.log.split("suppressed during rebuild ")[-1].split(",")[0])
     assert suppressed > 0, "the events the killed worker had published are not published again"
+
+
+PAIR = (AircraftId.from_text("A18148"), AircraftId.from_text("A384F6"))
+
+
+def _event(at: float, kind: str) -> AlertEvent:
+    return AlertEvent(at, kind, "warning", PAIR, None, None, None, None, None, "cv", None, "0000", ("light", "light"),
+                      "resolved" if kind == "cleared" else None)
+
+
+def _cycle(at: float, kind: str | None, frame: geo.LocalFrame, points: list[tuple[float, float]] | None) -> CycleResult:
+    """A cycle with the pair at `points` (None: neither is tracked any more) and one event of it."""
+    events = [] if kind is None else [_event(at, kind)]
+    if points is None:
+        return CycleResult(time=at, prediction=None, events=events)
+    positions = frame.to_enu([p[0] for p in points], [p[1] for p in points], [frame.elevation_m + 300.0] * 2)
+    no = np.zeros(2, dtype=bool)
+    prediction = CyclePrediction(ids=list(PAIR), positions_m=positions, past_m=np.repeat(positions[:, None], 11, 1),
+                                 samples_m=np.repeat(positions[:, None, None], 120, 2),
+                                 airspace=AirspaceState(no, no, ~no, no), pending=np.zeros((0, 2), dtype=np.int64),
+                                 predictor_of=dict.fromkeys(PAIR, "cv"), class_of=dict.fromkeys(PAIR, "light"))
+    return CycleResult(time=at, prediction=prediction, events=events)
+
+
+def test_an_episode_is_published_by_one_cell_and_passes_on_when_its_owner_no_longer_holds_the_pair() -> None:
+    cfg = _cfg()
+    cells, frame = Cells.from_config(cfg), geo.Site.from_reference(cfg.reference).local_frame()
+    first, second = "842a84dffffffff", "842a845ffffffff"  # neighbours at KBTP
+    at_first, at_second = h3.cell_to_latlng(first), h3.cell_to_latlng(second)
+    near_first = [(at_first[0], at_first[1] - 0.01), (at_first[0], at_first[1] + 0.01)]
+    near_second = [(at_second[0], at_second[1] - 0.01), (at_second[0], at_second[1] + 0.01)]
+    publishers = {cell: CellPublisher(cell, cells, frame, Counts(), lambda aircraft: None) for cell in (first, second)}
+    # Both engines see the pair: raised near the first cell's centre, then both fly into the second cell.
+    cycles = [(100.0, "raised", near_first), (101.0, "updated", near_first), (102.0, "updated", near_second),
+              (103.0, None, near_second), (104.0, "cleared", None)]
+    for at, kind, points in cycles:
+        result = _cycle(at, kind, frame, points)
+        for publisher in publishers.values():
+            for event in result.events:  # as the cycle gives its sinks the events, then its listeners the result
+                publisher.emit(event)
+            publisher(result, None)
+    sent = {cell: [(o.time, json.loads(o.payload)["event"]) for o in p.take()[0]] for cell, p in publishers.items()}
+    assert sent[first] == [(100.0, "raised"), (101.0, "updated")]
+    # The second cell owns the episode from the cycle its owner's halo stopped holding both aircraft; the
+    # cleared without positions keeps that owner.
+    assert sent[second] == [(102.0, "updated"), (104.0, "cleared")]

@@ -55,6 +55,7 @@ import time as wallclock
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import h3
 import nats
 import nats.errors
 import numpy as np
@@ -151,7 +152,10 @@ class CellPublisher(Sink):
         aircraft = [str(a) for a in record.get("aircraft", ())]
         owner = self.cell
         if aircraft:
-            position = self.position_of(AircraftId.from_text(aircraft[0]))
+            try:
+                position = self.position_of(AircraftId.from_text(aircraft[0]))
+            except ValueError:  # a Remote ID whose text form reads back as another id
+                position = None
             if position is not None:
                 lat, lon, _ = self.frame.to_wgs84(position)
                 owner = self.cells.home(float(lat), float(lon))
@@ -298,13 +302,22 @@ class Worker:
         self.counts = Counts()
         self.held: dict[str, Held] = {}
         self.trying: set[str] = set()
+        self._ignored: set[str] = set()
         self.lease_value = json.dumps({"worker": name}).encode()
         # One thread for every engine: the predictor is shared, and the event loop stays free to renew leases.
         self._engines = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="cell-engines")
         self._tasks: set[asyncio.Task] = set()
 
     async def run(self, url: str, stop: asyncio.Event) -> None:
-        client, self.js = await bus.connect(url, self.name)
+        # The client retries a server that is down for ever: a stop asked meanwhile ends the wait.
+        connecting, stopping = asyncio.create_task(bus.connect(url, self.name)), asyncio.create_task(stop.wait())
+        await asyncio.wait((connecting, stopping), return_when=asyncio.FIRST_COMPLETED)
+        stopping.cancel()
+        if not connecting.done():
+            connecting.cancel()
+            log.info("stopped before reaching %s", url)
+            return
+        client, self.js = connecting.result()
         try:
             self.cells_kv, self.leases, self.progress = await bus.ensure(self.js, self.cfg.cluster)
             await client.subscribe(wire.NEW_CELL_SUBJECT, queue=wire.WORKER_QUEUE, cb=self._new_cell)
@@ -356,6 +369,11 @@ class Worker:
 
     def _try_later(self, cell: str) -> None:
         if cell in self.held or cell in self.trying:
+            return
+        if not (h3.is_valid_cell(cell) and h3.get_resolution(cell) == self.cells.resolution):
+            if cell not in self._ignored:  # the scan finds it again every second: said once
+                self._ignored.add(cell)
+                log.warning("ignoring %r: no cell of this airspace", cell[:40])
             return
         delay = SPREAD_S * (len(self.held) + len(self.trying))
         self.trying.add(cell)
