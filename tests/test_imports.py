@@ -28,9 +28,10 @@ print(f"exit {status} torch {'torch' in sys.modules} numba {'numba' in sys.modul
 @pytest.mark.parametrize(("args", "status", "numba"), [
     (["--help"], 0, False),
     (["run", "--help"], 0, False),
+    (["worker", "--help"], 0, False),
     (["replay", TLOG, "--set", "samples=-1"], 2, False),
     (["replay", TLOG, "--set", "predictor=cv", "--alerts", "-"], 0, True),
-], ids=["help", "run-help", "config-error", "cv-replay"])
+], ids=["help", "run-help", "worker-help", "config-error", "cv-replay"])
 def test_the_command_imports_no_torch(args: list[str], status: int, numba: bool) -> None:
     done = subprocess.run([sys.executable, "-c", PROBE, *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
@@ -49,9 +50,10 @@ def test_a_replay_runs_where_no_compiled_code_can_be_cached() -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("args", [["--help"], ["run", "--help"], ["gateway", "--help"], ["alerts", "--help"],
-                                  ["replay", TLOG, "--set", "predictor=cv", "--alerts", "-"]],
-                         ids=["help", "run-help", "gateway-help", "alerts-help", "cv-replay"])
+                                  ["worker", "--help"], ["replay", TLOG, "--set", "predictor=cv", "--alerts", "-"]],
+                         ids=["help", "run-help", "gateway-help", "alerts-help", "worker-help", "cv-replay"])
 def test_only_the_cluster_commands_import_nats(args: list[str]) -> None:
+    """The cluster's NATS client is loaded only by a cluster command that runs."""
     probe = PROBE.replace("torch {'torch' in sys.modules} numba {'numba' in sys.modules}",
                           "nats {'nats' in sys.modules}")
     done = subprocess.run([sys.executable, "-c", probe, *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
