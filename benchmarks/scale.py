@@ -48,7 +48,7 @@ import numba
 import numpy as np
 
 from utm_predict import config
-from utm_predict.daemon import Daemon
+from utm_predict.daemon import Daemon, settle_start_up
 from utm_predict.offline import trajair
 from utm_predict.core import AircraftClass, AircraftId
 from utm_predict.core import Observation
@@ -192,6 +192,7 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
     and the narrow stage's and `_narrow`'s time over the brute force's."""
     daemon = Daemon(cfg, load_predictor(cfg.predictor, cfg.checkpoint), sinks=[])
     daemon.cycle.predictor = TiledAirfields(daemon.cycle.predictor)
+    settle_start_up()  # as `run` and `replay` do once the model is loaded
     n, seconds, _ = tracks_km.shape
     positions = daemon.cycle.frame_map.to_enu(tracks_km + tile_offsets_km(n, per_airfield)[:, None])  # (N, T, 3) m
     classes = [AircraftClass.UNKNOWN] * n
@@ -228,8 +229,10 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
         recorded.calls.clear()
         recorded.seconds = 0.0
     used = daemon.cycle.predictions.most_common()
+    # Before the TCN's limit is measured below, which allocates matrices of its own.
     print(f"  aircraft-cycles by predictor: {', '.join(f'{k} {v}' for k, v in used)}; "
-          f"alerts raised {daemon.cycle.pipeline.events['raised']}", flush=True)
+          f"alerts raised {daemon.cycle.pipeline.events['raised']}; peak RSS over the cycles "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB", flush=True)
     reuse = daemon.cycle.scene_predictions
     if reuse is not None:
         print(f"  scene predictions: {reuse.scenes_predicted} fresh, {reuse.scenes_reused} reused "

@@ -10,6 +10,7 @@ page, a plot); `stats()` is the one snapshot every report renders.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import signal
@@ -173,7 +174,16 @@ def _load(cfg: Config) -> tuple[Predictor | None, _StopFlag]:
     if stop.event.is_set():
         log.warning("stopped during start-up")
         return None, stop
+    settle_start_up()
     return predictor, stop
+
+
+def settle_start_up() -> None:
+    """Keep what start-up made (the modules, the model, the config) out of every later garbage
+    collection: it lives as long as the process, and a full collection walking it all would cost
+    tens of milliseconds in the middle of a cycle."""
+    gc.collect()
+    gc.freeze()
 
 
 def _assemble(cfg: Config, predictor: Predictor, ingest: Ingest, collision_sinks: list[Sink], *,
