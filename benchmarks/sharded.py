@@ -129,8 +129,10 @@ def one_run(workers: int, n: int, seconds: float, warmup: float, predictor: str)
         monitor = free_port(socket.SOCK_STREAM)
         server = NatsServer(Path(scratch) / "nats", monitor_port=monitor)
         settings = Path(scratch) / "bench.yaml"
-        # Every copy's receiver brings its ten aircraft; a cell's engine may track them all.
+        # Every copy's receiver brings its ten aircraft and a cell's engine may track them all; the
+        # copies span hundreds of km, all of it the site's area.
         settings.write_text(f"predictor: {predictor}\ntracking: {{max_aircraft: {max(500, n)}}}\n"
+                            "reference: {area_radius_km: 2000}\n"
                             f"rate_caps: {{per_link_per_s: {4 * n + 1000}, new_ids_burst: {max(500, n)}}}\n")
         common = ["--nats", server.url, "--config", str(settings)]
         logs = [open(Path(scratch) / f"w{k}.log", "w") for k in range(workers)]

@@ -74,18 +74,22 @@ def midpoint(lat_a: float, lon_a: float, lat_b: float, lon_b: float) -> tuple[fl
 def distance_to_cell_m(cell: str, lat: float, lon: float) -> float:
     """Metres from a point to a cell's hexagon (0 inside), on a plane tangent at the point.
 
-    A halo is tens of km against an Earth radius of 6,371 km: the tangent plane errs by well under 0.1%."""
+    A halo is tens of km against an Earth radius of 6,371 km: the tangent plane errs by well under
+    0.1%. Plain floats: a hexagon has six corners, too few for arrays to pay their way."""
     if h3.latlng_to_cell(lat, lon, h3.get_resolution(cell)) == cell:
         return 0.0
-    boundary = np.radians(np.array(h3.cell_to_boundary(cell)))
     lat0, lon0 = math.radians(lat), math.radians(lon)
-    dlon = (boundary[:, 1] - lon0 + math.pi) % (2 * math.pi) - math.pi
-    xy = np.column_stack([dlon * math.cos(lat0), boundary[:, 0] - lat0]) * EARTH_RADIUS_M
-    start, end = xy, np.roll(xy, -1, axis=0)
-    edge = end - start
-    t = np.clip(np.einsum("ij,ij->i", -start, edge) / np.einsum("ij,ij->i", edge, edge), 0.0, 1.0)
-    closest = start + t[:, None] * edge
-    return float(np.min(np.hypot(closest[:, 0], closest[:, 1])))
+    scale_east = math.cos(lat0) * EARTH_RADIUS_M
+    boundary = h3.cell_to_boundary(cell)
+    xs = [((math.radians(c_lon) - lon0 + math.pi) % (2 * math.pi) - math.pi) * scale_east for _, c_lon in boundary]
+    ys = [(math.radians(c_lat) - lat0) * EARTH_RADIUS_M for c_lat, _ in boundary]
+    nearest = math.inf
+    for k in range(len(xs)):
+        x0, y0, x1, y1 = xs[k - 1], ys[k - 1], xs[k], ys[k]
+        ex, ey = x1 - x0, y1 - y0
+        t = min(1.0, max(0.0, -(x0 * ex + y0 * ey) / (ex * ex + ey * ey)))
+        nearest = min(nearest, math.hypot(x0 + t * ex, y0 + t * ey))
+    return nearest
 
 
 @lru_cache(maxsize=MEMBERSHIP_CACHE)
@@ -95,7 +99,11 @@ def _cells_near(fine: str, halo: float, resolution: int) -> tuple[str, ...]:
     reach = halo + _circumradius_m(fine)
     home = h3.latlng_to_cell(lat, lon, resolution)
     rings = math.ceil(reach / (math.sqrt(3) * h3.average_hexagon_edge_length(resolution, "m") * 0.8)) + 1
-    return tuple(sorted(cell for cell in h3.grid_disk(home, rings) if distance_to_cell_m(cell, lat, lon) <= reach))
+    # A cell whose centre is farther than the reach and its own circumradius cannot be within it.
+    return tuple(sorted(
+        cell for cell in h3.grid_disk(home, rings)
+        if h3.great_circle_distance((lat, lon), h3.cell_to_latlng(cell), "m") <= reach + _circumradius_m(cell)
+        and distance_to_cell_m(cell, lat, lon) <= reach))
 
 
 def _circumradius_m(cell: str) -> float:

@@ -16,7 +16,7 @@ import math
 import signal
 import threading
 import time as wallclock
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterable
 
 from nats.errors import NoServersError
@@ -38,6 +38,7 @@ MAX_HANDED_OVER = 16384
 # How long the last acknowledgements of a recording may take before the command gives up.
 ACK_TIMEOUT_S = 60.0
 _DONE = None  # put on the queue once the reader has no more
+DRAIN_NOTICE = 256  # routings drained between two notices to a waiting recording reader
 
 
 class Publisher:
@@ -89,15 +90,23 @@ class Publisher:
 
 
 class _Reader:
-    """The thread reading a source: routes each message and hands the routings to the loop."""
+    """The thread reading a source: routes each message and hands the routings to the loop.
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, handed: asyncio.Queue, router: Router, live: bool) -> None:
-        self.loop, self.handed, self.router, self.live = loop, handed, router, live
+    The hand-over is a deque that the loop drains whole: the reader wakes the loop only when no
+    wake-up is pending, so under load one wake-up carries hundreds of frames instead of each frame
+    paying its own trip between the threads."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, router: Router, live: bool) -> None:
+        self.loop, self.router, self.live = loop, router, live
         self.stop = threading.Event()
         self.messages = 0
-        self.dropped = 0  # counted on the loop thread
+        self.dropped = 0
         self.last_time: float | None = None
         self.finished = False  # the source ended (a recording read to its end), not stopped
+        self.pending: deque[Routed | None] = deque()
+        self.ready = asyncio.Event()  # set on the loop's thread when there is something to drain
+        self.room = threading.Condition()  # a recording's reader waits on it for the loop to drain
+        self._wake_pending = False
 
     def feed(self, items: Iterable[tuple[float, object, int | None]], speed: float | None = None) -> None:
         started = first = None
@@ -121,21 +130,35 @@ class _Reader:
             else:
                 self.finished = True
         finally:
-            self._hand_over(_DONE)
+            self.pending.append(_DONE)  # never dropped: the loop waits for it
+            self._wake()
 
-    def _hand_over(self, routed: list[Routed] | None) -> None:
-        if self.live and routed is not _DONE:
-            self.loop.call_soon_threadsafe(self._offer, routed)
-        else:  # a recording waits for the server; so does the end marker, which must not be dropped
-            asyncio.run_coroutine_threadsafe(self.handed.put(routed), self.loop).result()
+    def _hand_over(self, routed: list[Routed]) -> None:
+        if len(self.pending) >= MAX_HANDED_OVER:
+            if self.live:  # a link is never held up by the server
+                if not self.dropped:
+                    log.warning("the NATS server is slower than the links: frames are dropped (counted)")
+                self.dropped += 1
+                return
+            with self.room:  # a recording waits for the server
+                self.room.wait_for(lambda: len(self.pending) < MAX_HANDED_OVER // 2 or self.stop.is_set())
+        self.pending.extend(routed)
+        self._wake()
 
-    def _offer(self, routed: list[Routed]) -> None:
-        try:
-            self.handed.put_nowait(routed)
-        except asyncio.QueueFull:
-            if not self.dropped:
-                log.warning("the NATS server is slower than the links: frames are dropped (counted)")
-            self.dropped += 1
+    def _wake(self) -> None:
+        if not self._wake_pending:
+            self._wake_pending = True
+            self.loop.call_soon_threadsafe(self._woken)
+
+    def _woken(self) -> None:
+        self._wake_pending = False
+        self.ready.set()
+
+    def drained_some(self) -> None:
+        """Called by the loop as it drains: a waiting recording reader may go on."""
+        if not self.live:
+            with self.room:
+                self.room.notify_all()
 
 
 def run(cfg: Config, nats_url: str, tlog: str | None = None, speed: float | None = None) -> int:
@@ -171,7 +194,7 @@ async def _run(cfg: Config, nats_url: str, source: TlogSource | MultiLinkSource,
         publisher = Publisher(client, js, cells_bucket)
         loop = asyncio.get_running_loop()
         live = isinstance(source, MultiLinkSource)
-        reader = _Reader(loop, asyncio.Queue(MAX_HANDED_OVER), router, live)
+        reader = _Reader(loop, router, live)
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, reader.stop.set)
         items = source if live else ((time, msg, 0) for time, msg in source)
@@ -181,9 +204,21 @@ async def _run(cfg: Config, nats_url: str, source: TlogSource | MultiLinkSource,
             log.info("listening on %s, publishing to %s", ", ".join(cfg.connect), nats_url)
         status = asyncio.create_task(_status_lines(reader, publisher, router))
         try:
-            while (routed := await reader.handed.get()) is not _DONE:
-                for item in routed:
-                    await publisher.send(item)
+            done = False
+            while not done:
+                await reader.ready.wait()
+                reader.ready.clear()
+                sent = 0
+                while reader.pending and not done:
+                    item = reader.pending.popleft()
+                    if item is _DONE:
+                        done = True
+                    else:
+                        await publisher.send(item)
+                        sent += 1
+                        if sent % DRAIN_NOTICE == 0:
+                            reader.drained_some()
+                reader.drained_some()
         finally:
             status.cancel()
             reader.stop.set()

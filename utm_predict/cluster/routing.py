@@ -84,8 +84,7 @@ class Router:
         if allowed is not None and obs.source not in allowed:
             self.rejects.add("source not allowed on link", f"{obs.source} report of {obs.aircraft_id} on link {link}")
             return []
-        lat, lon, _ = self.decoder.frame.to_wgs84(obs.position)
-        cells = self.cells.of(float(lat), float(lon))
+        cells = self.cells.of(*self.decoder.reported_lat_lon)
         routed = []
         if obs.source != "adsb":
             sender = _sender(msg, link)

@@ -100,6 +100,9 @@ class Decoder:
         # reports the position.
         self._armed: dict[tuple[AircraftId, int], tuple[float, bool]] = {}
         self._landed: dict[tuple[AircraftId, int], bool] = {}
+        # The WGS84 latitude and longitude of the last report `decode` accepted, as reported: what
+        # the cluster's gateway routes on, without converting the frame's position back.
+        self.reported_lat_lon: tuple[float, float] | None = None
 
     @classmethod
     def from_config(cls, cfg: "Config", rejects: Rejects) -> "Decoder":
@@ -272,6 +275,7 @@ class Decoder:
             return None
         position = np.array((east, north, up))
         position.flags.writeable = False
+        self.reported_lat_lon = (lat, lon)
         if velocity is not None:
             velocity = np.array(velocity)
             velocity.flags.writeable = False
