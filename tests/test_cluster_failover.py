@@ -196,7 +196,7 @@ def _find(lines: list[str], event: str, aircraft: list[str]) -> dict | None:
 
 
 class Feed(threading.Thread):
-    """The scene over UDP on the wall clock: each packet sent at its second after `started`."""
+    """The scene over UDP on the wall clock: each packet sent at its second after `started_at`."""
 
     def __init__(self, port: int, records: list[tuple[float, bytes, int]]) -> None:
         super().__init__(daemon=True)
