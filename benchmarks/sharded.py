@@ -18,7 +18,11 @@ Constant velocity predicts (`--predictor`): the shipped model knows only its own
 and the copies lie beyond it. The machine's cores are shared by the server, the gateway, the
 workers and this script's feed, as they would be on one machine.
 
+`--gateway-only N` measures the gateway alone instead: the CPU time of `gateway --tlog` and of
+the server for 40 s of N aircraft's reports, and how many cells a report goes to.
+
     python benchmarks/sharded.py [--workers 1,2,4] [--sizes 500,1000,2000] [--seconds 50] [--warmup 20]
+    python benchmarks/sharded.py --gateway-only 1000
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
+import resource
 import socket
 import subprocess
 import sys
@@ -44,10 +50,11 @@ sys.path.insert(0, str(ROOT / "tests"))
 from nats_server import NatsServer  # noqa: E402
 from utm_predict import config, geo  # noqa: E402
 from utm_predict.cluster import wire  # noqa: E402
-from utm_predict.mavlink import encode_adsb_vehicle  # noqa: E402
+from utm_predict.mavlink import TlogWriter, encode_adsb_vehicle  # noqa: E402
 
 TILE_SPACING_M = 40_000.0
 PER_FIELD = 10
+START_TIME = 1_767_225_600.0
 SPEED_MS = 50.0
 
 
@@ -176,6 +183,32 @@ def one_run(workers: int, n: int, seconds: float, warmup: float, predictor: str)
             "kept_up": bool(len(latencies) and np.percentile(lat, 99) < 1.0), "worker_log": tail}
 
 
+def gateway_cost(n: int, seconds: int, predictor: str) -> dict:
+    """CPU seconds of `gateway --tlog` and of the server for `seconds` of the layout's reports."""
+    with tempfile.TemporaryDirectory() as scratch:
+        server = NatsServer(Path(scratch) / "nats")
+        settings = Path(scratch) / "bench.yaml"
+        settings.write_text(f"predictor: {predictor}\nreference: {{area_radius_km: 2000}}\n"
+                            f"rate_caps: {{per_link_per_s: {4 * n + 1000}, new_ids_burst: {max(500, n)}}}\n")
+        traffic = SpreadTraffic(n, geo.Site.from_reference(config.load(settings).reference).local_frame())
+        recording = Path(scratch) / "spread.tlog"
+        with TlogWriter(recording) as tlog:
+            for second in range(seconds):
+                for k, packet in enumerate(traffic.packets(float(second))):
+                    tlog.write(packet, START_TIME + second + k / n)
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        done = subprocess.run([sys.executable, "-m", "utm_predict.cli", "gateway", "--tlog", str(recording),
+                               "--nats", server.url, "--config", str(settings)], capture_output=True, text=True)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        with open(f"/proc/{server.process.pid}/stat") as stat:
+            fields = stat.read().split()
+        server_s = (int(fields[13]) + int(fields[14])) / os.sysconf("SC_CLK_TCK")
+        server.close()
+    published = int(done.stderr.rsplit("published ", 1)[1].split()[0])
+    gateway_s = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+    return {"frames": n * seconds, "published": published, "gateway_cpu_s": gateway_s, "server_cpu_s": server_s}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--workers", default="1,2,4")
@@ -184,7 +217,16 @@ def main() -> int:
     parser.add_argument("--warmup", type=float, default=20.0)
     parser.add_argument("--predictor", default="cv")
     parser.add_argument("--json", type=Path, help="also write the rows here")
+    parser.add_argument("--gateway-only", type=int, metavar="N",
+                        help="instead: the gateway's and the server's CPU time for 40 s of N aircraft from a recording")
     args = parser.parse_args()
+    if args.gateway_only:
+        cost = gateway_cost(args.gateway_only, 40, args.predictor)
+        print(f"python benchmarks/sharded.py --gateway-only {args.gateway_only}\n"
+              f"{cost['frames']:,} frames published {cost['published']:,} times ("
+              f"{cost['published'] / cost['frames']:.2f} cells a frame): gateway {cost['gateway_cpu_s']:.1f} s of CPU "
+              f"({cost['gateway_cpu_s'] / cost['frames'] * 1e6:.0f} us a frame), server {cost['server_cpu_s']:.1f} s")
+        return 0
     rows = []
     print(f"python benchmarks/sharded.py --workers {args.workers} --sizes {args.sizes} --seconds {args.seconds:g} "
           f"--warmup {args.warmup:g} --predictor {args.predictor}")

@@ -29,9 +29,10 @@ pytest.importorskip("nats")
 pytest.importorskip("h3")
 
 from nats.js.api import ConsumerConfig, DeliverPolicy  # noqa: E402
-from nats.js.errors import KeyNotFoundError, NoKeysError  # noqa: E402
+from nats.js.errors import NoKeysError  # noqa: E402
 
 from cluster_scenes import FIELDS_KM, LIGHT  # noqa: E402
+from test_cluster_worker import holders_in  # noqa: E402
 from uas_scenes import FRAME, T0, Scene  # noqa: E402
 from utm_predict import config  # noqa: E402
 from utm_predict.cluster import bus, wire  # noqa: E402
@@ -136,19 +137,7 @@ class Cluster:
         return self.loop.run_until_complete(coroutine)
 
     def holders(self) -> dict[str, str]:
-        async def read() -> dict[str, str]:
-            try:
-                keys = await self.leases.keys()
-            except NoKeysError:
-                return {}
-            found: dict[str, str] = {}
-            for key in keys:
-                try:
-                    found[key] = json.loads((await self.leases.get(key)).value)["worker"]
-                except KeyNotFoundError:
-                    pass  # lapsed or released since the listing
-            return found
-        return self._run(read())
+        return self._run(holders_in(self.leases))
 
     def known_cells(self) -> set[str]:
         async def read() -> set[str]:

@@ -24,7 +24,7 @@ pytest.importorskip("nats")
 pytest.importorskip("h3")
 
 from nats.js.api import ConsumerConfig, DeliverPolicy  # noqa: E402
-from nats.js.errors import NoKeysError  # noqa: E402
+from nats.js.errors import KeyNotFoundError, NoKeysError  # noqa: E402
 
 import h3  # noqa: E402
 import numpy as np  # noqa: E402
@@ -162,14 +162,25 @@ async def read_alerts(url: str, cells: set[str]) -> list[dict]:
     return lines
 
 
-async def lease_holders(url: str) -> dict[str, str]:
-    nc, js = await bus.connect(url, "test-leases")
-    _, leases, _ = await bus.ensure(js, _cfg().cluster)
+async def holders_in(leases) -> dict[str, str]:
+    """Cell → the worker holding it now; a lease that lapses between the listing and its read is held by none."""
     try:
         keys = await leases.keys()
     except NoKeysError:
-        keys = []
-    holders = {key: json.loads((await leases.get(key)).value)["worker"] for key in keys}
+        return {}
+    found: dict[str, str] = {}
+    for key in keys:
+        try:
+            found[key] = json.loads((await leases.get(key)).value)["worker"]
+        except KeyNotFoundError:
+            pass
+    return found
+
+
+async def lease_holders(url: str) -> dict[str, str]:
+    nc, js = await bus.connect(url, "test-leases")
+    _, leases, _ = await bus.ensure(js, _cfg().cluster)
+    holders = await holders_in(leases)
     await nc.drain()
     return holders
 
