@@ -47,6 +47,9 @@ WORKERS = ("wa", "wb", "wc")
 FIELDS = FIELDS_KM[:3]
 CLOSE_AT_S = 20.0  # the UAV pairs start closing; the kill comes once the victim has raised an alert
 UAV_GAP_M, UAV_SPEED_MS, UAV_LATERAL_M = 800.0, 10.0, 15.0
+# The light pair meets 100 m north of the UAVs (and 560 m above them), so that both pairs belong to one
+# cell: the light pair's alert, raised at once, is the victim's before the UAVs close.
+LIGHT_NORTH_M = -700.0
 SECONDS = 80  # the feed's length; the test stops it once the UAV loss is written
 TAKEOVER_S = 10.0  # lease_s 5 and the 1 s scan, with room for the server's expiry timer
 MIN_NOTICE_S = 30.0  # the UAV loss comes at least this long after the kill
@@ -72,8 +75,8 @@ def scene() -> Scene:
     for k, (east_km, north_km) in enumerate(FIELDS):
         centre = np.array([east_km * 1000, north_km * 1000, 0.0])
         for t in range(SECONDS):
-            built.adsb(0xA00001 + 2 * k, t + 0.1, centre + [-2000 + 50 * t, 300, 600], [50, 0, 0], LIGHT)
-            built.adsb(0xA00002 + 2 * k, t + 0.3, centre + [2000 - 50 * t, 300, 600], [-50, 0, 0], LIGHT)
+            built.adsb(0xA00001 + 2 * k, t + 0.1, centre + [-2000 + 50 * t, LIGHT_NORTH_M, 600], [50, 0, 0], LIGHT)
+            built.adsb(0xA00002 + 2 * k, t + 0.3, centre + [2000 - 50 * t, LIGHT_NORTH_M, 600], [-50, 0, 0], LIGHT)
             flown = UAV_SPEED_MS * max(0.0, t - CLOSE_AT_S)
             speed = UAV_SPEED_MS if t >= CLOSE_AT_S else 0.0
             built.uav(1 + 2 * k, t + 0.5, centre + [-UAV_GAP_M / 2 + flown, -800, 40], [speed, 0, 0])
@@ -217,6 +220,8 @@ def test_a_killed_workers_cells_go_on_with_no_alert_lost_or_doubled(nats_server,
     lats, lons, _ = FRAME.to_wgs84(np.array([[-UAV_GAP_M / 2, -800.0, 40.0],
                                              [UAV_GAP_M / 2, -800.0 + UAV_LATERAL_M, 40.0]]))
     uav_cell = cells.owner(float(lats[0]), float(lons[0]), float(lats[1]), float(lons[1]))  # the first field's
+    light_lats, light_lons, _ = FRAME.to_wgs84(np.array([[-2000.0, LIGHT_NORTH_M, 600.0], [2000.0, LIGHT_NORTH_M, 600.0]]))
+    assert cells.owner(float(light_lats[0]), float(light_lons[0]), float(light_lats[1]), float(light_lons[1])) == uav_cell
     port = free_port()
     out = tmp_path / "alerts.jsonl"
     workers = {name: start(name, "worker", "--nats", nats_server.url, "--name", name, "--set", "predictor=cv")

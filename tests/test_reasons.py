@@ -14,7 +14,9 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 def _readme_table() -> dict[str, tuple[str, ...]]:
     text = README.read_text()
-    section = text[text.index("### Every reason an input is skipped"):]
+    start = text.index("### Every reason an input is skipped")
+    following = text.find("\n## ", start)
+    section = text[start:following if following >= 0 else len(text)]
     rows = re.findall(r"^\| (?!stage|---)(.+?) \| (.+?) \|$", section, flags=re.MULTILINE)
     return {stage: tuple(re.findall(r"`([^`]+)`", _strip_notes(reasons)))
             for stage, reasons in rows}
