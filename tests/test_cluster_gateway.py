@@ -217,7 +217,21 @@ def test_a_line_cut_short_by_a_crash_is_removed_before_writing_on(tmp_path) -> N
     out = tmp_path / "alerts.jsonl"
     out.write_bytes(_alert(0) + b"\n" + _alert(1)[:9])
     alerts = AlertFile(out)
-    alerts.write(_alert(0).decode())  # the last whole line, delivered again: not written twice
-    alerts.write(_alert(1).decode())
+    alerts.add(_alert(0).decode())  # the last whole line, delivered again: not written twice
+    alerts.add(_alert(1).decode())
+    alerts.sync()
     alerts.close()
     assert out.read_bytes().splitlines() == [_alert(0), _alert(1)]
+
+
+def test_a_batch_written_but_not_acked_is_not_written_twice(tmp_path) -> None:
+    """A crash after a batch's lines reached the file and before its ack: the batch comes again from
+    its first line, and only the lines after what the file holds are written."""
+    out = tmp_path / "alerts.jsonl"
+    out.write_bytes(b"".join(_alert(n) + b"\n" for n in range(5)))  # 0-1 acked, 2-4 written unacked
+    alerts = AlertFile(out)
+    for n in range(2, 8):
+        alerts.add(_alert(n).decode())
+    alerts.sync()
+    alerts.close()
+    assert out.read_bytes().splitlines() == [_alert(n) for n in range(8)]

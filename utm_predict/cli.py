@@ -51,6 +51,14 @@ def _config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--alerts", metavar="PATH", help="alerts JSON-lines file, or - for stdout (config: alerts)")
 
 
+def _cluster_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--nats", metavar="URL", help="NATS server (default nats://127.0.0.1:4222)")
+    p.add_argument("--config", metavar="FILE", help="YAML file laid over the packaged defaults: the same for the "
+                                                    "gateways, workers and alert consumer of one cluster")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one dotted config key (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="utm-predict", description=
                                      "Predict aircraft trajectories from MAVLink and alert before loss of separation.")
@@ -85,29 +93,19 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "an end marker to every cell it reached")
     p.add_argument("--speed", type=float, metavar="X",
                    help="with --tlog: X times the recorded pace (default: as fast as the server takes it)")
-    p.add_argument("--nats", metavar="URL", help="NATS server (default nats://127.0.0.1:4222)")
-    p.add_argument("--config", metavar="FILE", help="YAML file laid over the packaged defaults")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one dotted config key (repeatable)")
+    _cluster_args(p)
 
     p = sub.add_parser("alerts", help="write the cluster's alert events from NATS JetStream to one JSON-lines file")
-    p.add_argument("--nats", metavar="URL", help="NATS server (default nats://127.0.0.1:4222)")
     p.add_argument("--out", required=True, metavar="FILE.jsonl", help="appended to; a restart goes on where it stopped")
     p.add_argument("--durable", default="alerts-file", metavar="NAME",
                    help="the consumer's durable name: one per file (default alerts-file)")
     p.add_argument("--until-ended", action="store_true",
                    help="exit once every cell has sent its end-of-recording marker (after gateway --tlog)")
-    p.add_argument("--config", metavar="FILE", help="YAML file laid over the packaged defaults (its cluster section)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one dotted config key (repeatable)")
+    _cluster_args(p)
 
     p = sub.add_parser("worker", help="take airspace cells by lease on NATS JetStream and alert for them "
                                       "(more than one machine)")
-    p.add_argument("--nats", default=None, metavar="URL", help="NATS server (default nats://127.0.0.1:4222)")
-    p.add_argument("--config", metavar="FILE", help="YAML file laid over the packaged defaults (the cluster "
-                                                    "section the same as the gateway's)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one dotted config key (repeatable)")
+    _cluster_args(p)
     p.add_argument("--name", metavar="NAME", help="this worker's name in its leases (default: host-pid)")
 
     p = sub.add_parser("score-alerts", help="detection rate, lead time and false alerts of an alerts file "

@@ -1,11 +1,12 @@
 """The `alerts` command: the alert stream → one JSON-lines file, as `run --alerts` writes it.
 
-A durable pull consumer: each line is written, flushed and fsynced before its message is acked,
-so a crash loses nothing and a restart goes on from the first unacked message. A line written
-but not acked comes again; it is written only if it is not already the file's last line (acks
-are sent one at a time, in order, and confirmed, so only that one line can be written and
-unacked). A restart makes the consumer afresh from the message after the last one acked, so that
-the file keeps the stream's order.
+A durable pull consumer. The lines of each fetched batch are written, flushed and fsynced once,
+and only then is the batch acked (the consumer acks all up to its last message), so a crash loses
+nothing and one fsync carries a batch, not a line. A restart makes the consumer afresh from the
+message after the last one acked, so that the file keeps the stream's order. What a crash wrote
+but never acked comes again: those lines are the first ones redelivered, and the file's tail
+ends with them, so the lines redelivered that the tail already holds, in order, are not written
+again.
 
 `--until-ended`: done once the consumer has nothing left and every cell of the cells bucket has
 its END marker as the last message on its alert subject (a worker sends it after a recording's
@@ -35,28 +36,46 @@ FETCH_BATCH = 256
 FETCH_WAIT_S = 1.0
 # A message not acked within this is delivered again (this consumer died while writing it).
 ACK_WAIT_S = 30.0
-# Read from the end of the file for its last line: far more than any alert line.
+# Read from the end of the file for its last batch of lines: far more than a batch of alert lines.
 TAIL_BYTES = 1 << 20
 
 
 class AlertFile:
-    """The file, appended one line at a time; knows its last line to recognise a redelivery."""
+    """The file, appended a batch at a time; it knows its tail to recognise lines delivered again."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.last_line = _last_line(self.path)
+        self._tail = _tail_lines(self.path)  # what a crash may have written unacked; emptied once passed
+        self._expected: list[str] = []
         self.file = self.path.open("a", encoding="utf-8")
         self.written = 0
         self.skipped = 0
 
-    def write(self, line: str) -> None:
-        if line == self.last_line:
-            return  # written before the crash that kept its ack from the server
+    def add(self, line: str) -> None:
+        """One line, written at the next `sync`, unless it is the tail's next redelivered line."""
+        if self._is_redelivered(line):
+            return
         self.file.write(line + "\n")
+        self.written += 1
+
+    def sync(self) -> None:
+        """Every line added is on disk."""
         self.file.flush()
         os.fsync(self.file.fileno())
-        self.last_line = line
-        self.written += 1
+
+    def _is_redelivered(self, line: str) -> bool:
+        if self._tail is not None:  # the first line after opening: where the tail holds it, the rest of the
+            tail, self._tail = self._tail, None  # tail after it is what comes next
+            if line in tail:
+                at = len(tail) - 1 - tail[::-1].index(line)
+                self._expected = tail[at + 1:]
+                return True
+            return False
+        if self._expected and line == self._expected[0]:
+            self._expected.pop(0)
+            return True
+        self._expected = []
+        return False
 
     def close(self) -> None:
         self.file.close()
@@ -102,21 +121,25 @@ async def _consume(settings: Cluster, nats_url: str, out: str, durable: str, unt
             for msg in messages:
                 if msg.headers and wire.END_HEADER in msg.headers:
                     ended.add(msg.subject.removeprefix(wire.alert_subject("")))
+                    continue
+                line = alert_line(msg.data)
+                if line is None:
+                    if not alerts.skipped:
+                        log.warning("skipping a message on %s that is not one JSON object (%d bytes; further "
+                                    "ones are only counted)", msg.subject, len(msg.data))
+                    alerts.skipped += 1
                 else:
-                    line = alert_line(msg.data)
-                    if line is None:
-                        if not alerts.skipped:
-                            log.warning("skipping a message on %s that is not one JSON object (%d bytes; further "
-                                        "ones are only counted)", msg.subject, len(msg.data))
-                        alerts.skipped += 1
-                    else:
-                        alerts.write(line)
-                await msg.ack_sync()
+                    alerts.add(line)
+            if messages:
+                alerts.sync()
+                await messages[-1].ack_sync()  # acks the whole batch: the consumer acks all up to it
             if until_ended and not messages and await _all_ended(js, cells, subscription, durable, ended):
                 break
     finally:
         alerts.close()
-        await client.drain()
+        # Every line written was acked and confirmed: nothing is left to drain, and draining a pull
+        # subscription waits out its timeout.
+        await client.close()
     log.info("stopped: %d lines written to %s, %d messages skipped as not one JSON object",
              alerts.written, out, alerts.skipped)
     return 0
@@ -134,7 +157,7 @@ async def _consumer_config(js, durable: str) -> ConsumerConfig:
     else:
         start = info.ack_floor.stream_seq + 1
         await js.delete_consumer(wire.ALERT_STREAM, durable)
-    return ConsumerConfig(durable_name=durable, ack_policy=AckPolicy.EXPLICIT, ack_wait=ACK_WAIT_S,
+    return ConsumerConfig(durable_name=durable, ack_policy=AckPolicy.ALL, ack_wait=ACK_WAIT_S,
                           deliver_policy=DeliverPolicy.ALL if start is None else DeliverPolicy.BY_START_SEQUENCE,
                           opt_start_seq=start, filter_subject=wire.alert_subject("*"), max_ack_pending=FETCH_BATCH)
 
@@ -159,9 +182,9 @@ async def _all_ended(js, cells, subscription, durable: str, ended: set[str]) -> 
     return True
 
 
-def _last_line(path: Path) -> str | None:
-    """The file's last whole line; a line cut short by a crash while writing it is cut off (its
-    message was not acked, so it comes again). None for no file or an empty one."""
+def _tail_lines(path: Path) -> list[str] | None:
+    """The file's last whole lines (up to a batch's worth); a line cut short by a crash while writing
+    it is cut off (its message was not acked, so it comes again). None for no file or an empty one."""
     if not path.is_file():
         return None
     with path.open("rb+") as file:
@@ -174,5 +197,7 @@ def _last_line(path: Path) -> str | None:
             log.warning("%s ends in a line cut short; it is removed and written again", path)
             file.truncate(cut)
             tail = tail[:cut - start]
-    lines = tail.rstrip(b"\n").split(b"\n")
-    return lines[-1].decode("utf-8", "replace") if lines[-1] else None
+    lines = [line.decode("utf-8", "replace") for line in tail.split(b"\n")[:-1]]
+    if start > 0:
+        lines = lines[1:]  # the first may be the end of a longer line
+    return lines[-FETCH_BATCH:] or None
