@@ -13,7 +13,7 @@ import pytest
 
 class NatsServer:
     def __init__(self, store: Path, monitor_port: int | None = None) -> None:
-        binary = shutil.which("nats-server") or ("/usr/sbin/nats-server" if Path("/usr/sbin/nats-server").exists() else None)
+        binary = shutil.which("nats-server")
         if binary is None:
             pytest.skip("nats-server is not installed (Debian: apt-get install nats-server); the cluster tests need a real one")
         with socket.socket() as s:

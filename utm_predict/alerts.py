@@ -41,11 +41,11 @@ import json
 import logging
 import os
 import sys
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Hashable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import repeat
-from typing import NamedTuple, Protocol
+from typing import Generic, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
@@ -321,7 +321,7 @@ RAISED, UPDATED, LOSS, CLEARED = range(len(EVENT_KINDS))
 class _Pairs:
     """Every pair with an alert or waiting to raise one, as arrays sorted by `key`.
 
-    key: the two aircraft's codes (`AlertManager._code_of`), the first's in the high 32 bits.
+    key: the two aircraft's codes (`AlertManager._aircraft`), the first's in the high 32 bits.
     NaN is "none" in the time columns."""
 
     key: np.ndarray  # int64
@@ -334,9 +334,9 @@ class _Pairs:
     reported_time_to_los_s: np.ndarray  # the figure of the last event (NaN: it predicted no loss), and its time
     reported_at: np.ndarray
     in_loss: np.ndarray  # bool
-    predictors: np.ndarray  # (M, 2) int64 codes of the two aircraft's predictors (`AlertManager._predictor_names`)
+    predictors: np.ndarray  # (M, 2) int64 codes of the two aircraft's predictors (`AlertManager._predictors`)
     alert_id: np.ndarray  # int64: the live alert's 32-bit id (`_alert_ids`)
-    classes: np.ndarray  # (M, 2) int64 codes of the two aircraft's classes when raised (`AlertManager._class_names`)
+    classes: np.ndarray  # (M, 2) int64 codes of the two aircraft's classes when raised (`AlertManager._classes`)
 
     @classmethod
     def none(cls) -> _Pairs:
@@ -368,6 +368,27 @@ class _Pairs:
 CODES_COMPACTED_AT = 1 << 16
 
 
+_Coded = TypeVar("_Coded", bound=Hashable)
+
+
+class _Codes(Generic[_Coded]):
+    """Small integer codes for the values an array column names, given in order of first use."""
+
+    def __init__(self, values: list[_Coded] | None = None) -> None:
+        self.values: list[_Coded] = values or []
+        self._code_of = {value: code for code, value in enumerate(self.values)}
+
+    def code(self, value: _Coded) -> int:
+        code = self._code_of.get(value)
+        if code is None:
+            code = self._code_of[value] = len(self.values)
+            self.values.append(value)
+        return code
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+
 class AlertManager:
     """The alert lifecycle of every pair at once: each cycle's decisions are array operations over the
     pairs of the cycle's `ConflictSet` and the pairs with live alerts, whose state is arrays too (no
@@ -386,13 +407,10 @@ class AlertManager:
         self.hysteresis = hysteresis
         self.sinks = list(sinks)
         self._pairs = _Pairs.none()
-        self._code_of: dict[AircraftId, int] = {}  # aircraft → its code in the pair keys
-        self._aircraft: list[AircraftId] = []  # code → aircraft
-        self._class_names: list[str] = []
-        self._class_code_of: dict[str, int] = {}
+        self._aircraft: _Codes[AircraftId] = _Codes()  # the codes in the pair keys
+        self._classes: _Codes[str] = _Codes()
         self._class_pairs: dict[tuple[int, int], tuple[str, str]] = {}  # one tuple per class pair, shared by events
-        self._predictor_names: list[str] = []
-        self._predictor_code_of: dict[str, int] = {}
+        self._predictors: _Codes[str] = _Codes()
         self._predictor_pair_names: dict[tuple[int, int], str] = {}
         self._started = False
 
@@ -589,7 +607,7 @@ class AlertManager:
                     sink.emit(event)
 
     def _pairs_of(self, keys: np.ndarray) -> list[tuple[AircraftId, AircraftId]]:
-        aircraft = self._aircraft
+        aircraft = self._aircraft.values
         return list(zip([aircraft[c] for c in (keys >> 32).tolist()],
                         [aircraft[c] for c in (keys & 0xFFFFFFFF).tolist()]))
 
@@ -599,7 +617,7 @@ class AlertManager:
         among themselves."""
         codes, inverse = np.unique(np.concatenate([keys >> 32, keys & 0xFFFFFFFF]), return_inverse=True)
         position = {a: k for k, a in enumerate(ids)} if len(codes) else {}
-        aircraft = [self._aircraft[c] for c in codes.tolist()]
+        aircraft = [self._aircraft.values[c] for c in codes.tolist()]
         # An aircraft at position k ranks at 2k + 1; one that would be inserted before position k at 2k.
         main = np.array([2 * position[a] + 1 if a in position else 2 * bisect.bisect_left(ids, a)
                          for a in aircraft], dtype=np.int64)
@@ -615,21 +633,15 @@ class AlertManager:
                      class_of: Mapping[AircraftId, str]) -> np.ndarray:
         """(R, 2) the class codes of these pairs' aircraft (indices into `ids`); Python per aircraft."""
         aircraft, inverse = np.unique(np.concatenate([first, second]), return_inverse=True)
-        codes = np.array([self._class_code(class_of.get(ids[k], "unknown")) for k in aircraft.tolist()],
+        codes = np.array([self._classes.code(class_of.get(ids[k], "unknown")) for k in aircraft.tolist()],
                          dtype=np.int64)[inverse]
         return np.column_stack([codes[:len(first)], codes[len(first):]])
 
-    def _class_code(self, name: str) -> int:
-        code = self._class_code_of.get(name)
-        if code is None:
-            code = self._class_code_of[name] = len(self._class_names)
-            self._class_names.append(name)
-        return code
 
     def _class_pair(self, first: int, second: int) -> tuple[str, str]:
         pair = self._class_pairs.get((first, second))
         if pair is None:
-            pair = self._class_pairs[first, second] = (self._class_names[first], self._class_names[second])
+            pair = self._class_pairs[first, second] = (self._classes.values[first], self._classes.values[second])
         return pair
 
     @staticmethod
@@ -648,44 +660,31 @@ class AlertManager:
         in_pairs = np.unique(np.concatenate([conflicts.first, conflicts.second]))
         code, predictor = np.zeros((2, len(conflicts.ids)), dtype=np.int64)
         aircraft = [conflicts.ids[k] for k in in_pairs]
-        code[in_pairs] = [self._code(a) for a in aircraft]
-        predictor[in_pairs] = [self._predictor_code(name_of(a)) for a in aircraft]
+        code[in_pairs] = [self._aircraft.code(a) for a in aircraft]
+        predictor[in_pairs] = [self._predictors.code(name_of(a)) for a in aircraft]
         keys = (code[conflicts.first] << 32) | code[conflicts.second]
         return keys, np.column_stack([predictor[conflicts.first], predictor[conflicts.second]])
 
-    def _code(self, aircraft: AircraftId) -> int:
-        code = self._code_of.get(aircraft)
-        if code is None:
-            code = self._code_of[aircraft] = len(self._aircraft)
-            self._aircraft.append(aircraft)
-        return code
 
-    def _predictor_code(self, name: str) -> int:
-        code = self._predictor_code_of.get(name)
-        if code is None:
-            code = self._predictor_code_of[name] = len(self._predictor_names)
-            self._predictor_names.append(name)
-        return code
 
     def _predictor_name(self, first: int, second: int) -> str:
         """The pair's predictors, as an event names them: "gmrnet", "cv+gmrnet"."""
         name = self._predictor_pair_names.get((first, second))
         if name is None:
             name = self._predictor_pair_names[first, second] = "+".join(
-                sorted({self._predictor_names[first], self._predictor_names[second]}))
+                sorted({self._predictors.values[first], self._predictors.values[second]}))
         return name
 
     def _compact_codes(self) -> None:
         """Drop the codes of aircraft in no held pair once most codes are, renumbering the rest in order
         (so the keys keep their order); a long run sees aircraft without end."""
-        if len(self._code_of) < CODES_COMPACTED_AT:
+        if len(self._aircraft) < CODES_COMPACTED_AT:
             return
         key = self._pairs.key
         live = np.unique(np.concatenate([key >> 32, key & 0xFFFFFFFF]))
-        if 2 * len(live) > len(self._code_of):
+        if 2 * len(live) > len(self._aircraft):
             return
-        self._aircraft = [self._aircraft[c] for c in live.tolist()]
-        self._code_of = {a: code for code, a in enumerate(self._aircraft)}
+        self._aircraft = _Codes([self._aircraft.values[c] for c in live.tolist()])
         renumbered = (np.searchsorted(live, key >> 32) << 32) | np.searchsorted(live, key & 0xFFFFFFFF)
         self._pairs = dataclasses.replace(self._pairs, key=renumbered)
 
