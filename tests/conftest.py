@@ -94,6 +94,23 @@ def live_daemon():
 
 
 @pytest.fixture
+def start_cli(tmp_path):
+    """A function starting `utm-predict ARGS...` as `name` (its log in tmp_path/NAME.log); whatever the
+    test left running is killed at its end."""
+    from cli_process import CliProcess
+    started: list[CliProcess] = []
+
+    def start(name: str, *args: str) -> CliProcess:
+        process = CliProcess(name, list(args), tmp_path / f"{name}.log")
+        started.append(process)
+        return process
+
+    yield start
+    for process in started:
+        process.kill()
+
+
+@pytest.fixture
 def nats_server(tmp_path):
     """A real nats-server with JetStream for one test (skips where none is installed)."""
     from nats_server import NatsServer

@@ -18,7 +18,6 @@ pytest.importorskip("nats")
 pytest.importorskip("h3")
 
 from cluster_scenes import spread_crossing  # noqa: E402
-from test_cluster_worker import WorkerProcess  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SETTINGS = ("predictor=cv",)
@@ -40,7 +39,7 @@ def _events(path: Path) -> list[tuple]:
 
 
 @pytest.mark.slow
-def test_three_workers_alert_as_one_replay_of_a_recording_over_several_cells(nats_server, tmp_path):
+def test_three_workers_alert_as_one_replay_of_a_recording_over_several_cells(nats_server, start_cli, tmp_path):
     tlog = spread_crossing().write(tmp_path / "spread_crossing.tlog")
     replayed = tmp_path / "replay.jsonl"
     done = _cli("replay", str(tlog), "--alerts", str(replayed))
@@ -49,7 +48,8 @@ def test_three_workers_alert_as_one_replay_of_a_recording_over_several_cells(nat
     pairs = Counter((json.loads(e[3])[0], json.loads(e[1])) for e in expected)
     assert pairs[("B00001", "raised")] == 1 and len({e[3] for e in expected}) == 10
 
-    workers = [WorkerProcess(nats_server.url, f"w{k}", tmp_path / f"w{k}.log") for k in range(3)]
+    workers = [start_cli(f"w{k}", "worker", "--nats", nats_server.url, "--name", f"w{k}",
+                         *(a for s in SETTINGS for a in ("--set", s))) for k in range(3)]
     try:
         for worker in workers:
             worker.wait_for(f"worker {worker.name} ready")

@@ -13,11 +13,8 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -42,7 +39,6 @@ from utm_predict.cluster.cells import Cells  # noqa: E402
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-CLI = [sys.executable, "-m", "utm_predict.cli"]
 WORKERS = ("wa", "wb", "wc")
 FIELDS = FIELDS_KM[:3]
 CLOSE_AT_S = 20.0  # the UAV pairs start closing; the kill comes once the victim has raised an alert
@@ -54,7 +50,6 @@ SECONDS = 80  # the feed's length; the test stops it once the UAV loss is writte
 TAKEOVER_S = 10.0  # lease_s 5 and the 1 s scan, with room for the server's expiry timer
 MIN_NOTICE_S = 30.0  # the UAV loss comes at least this long after the kill
 # Bounds on a hung process only; nothing here is timed but the takeover.
-START_S = 300.0
 IN_FEED_S = 60.0  # what the test waits for during the feed comes well within this
 LATE_S = 30.0  # how long after its scheduled time an alert line may take to reach the file
 
@@ -82,50 +77,6 @@ def scene() -> Scene:
             built.uav(1 + 2 * k, t + 0.5, centre + [-UAV_GAP_M / 2 + flown, -800, 40], [speed, 0, 0])
             built.uav(2 + 2 * k, t + 0.7, centre + [UAV_GAP_M / 2 - flown, -800 + UAV_LATERAL_M, 40], [-speed, 0, 0])
     return built
-
-
-class Process:
-    """A `utm-predict` command, its log in a file (a full pipe never blocks it)."""
-
-    def __init__(self, args: list[str], log_path: Path) -> None:
-        self.log_path = log_path
-        self._log = open(log_path, "w")
-        self.process = subprocess.Popen([*CLI, *args], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=self._log,
-                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
-
-    @property
-    def log(self) -> str:
-        return self.log_path.read_text()
-
-    def wait_for(self, text: str) -> None:
-        deadline = time.monotonic() + START_S
-        while text not in self.log:
-            assert self.process.poll() is None, f"{self.log_path.stem} exited\n{self.log}"
-            assert time.monotonic() < deadline, f"{self.log_path.stem} never logged {text!r}\n{self.log}"
-            time.sleep(0.1)
-
-    def stop(self) -> int:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-        code = self.process.wait(60)
-        self._log.close()
-        return code
-
-
-@pytest.fixture
-def start(tmp_path):
-    started: list[Process] = []
-
-    def run(name: str, *args: str) -> Process:
-        process = Process(list(args), tmp_path / f"{name}.log")
-        started.append(process)
-        return process
-
-    yield run
-    for process in started:
-        if process.process.poll() is None:
-            process.process.kill()
-            process.process.wait()
 
 
 class Cluster:
@@ -215,7 +166,7 @@ def _wait_until(condition, what: str, timeout_s: float, interval_s: float = 0.2)
     return value
 
 
-def test_a_killed_workers_cells_go_on_with_no_alert_lost_or_doubled(nats_server, start, free_port, tmp_path):
+def test_a_killed_workers_cells_go_on_with_no_alert_lost_or_doubled(nats_server, start_cli, free_port, tmp_path):
     cells = Cells.from_config(config.load())
     lats, lons, _ = FRAME.to_wgs84(np.array([[-UAV_GAP_M / 2, -800.0, 40.0],
                                              [UAV_GAP_M / 2, -800.0 + UAV_LATERAL_M, 40.0]]))
@@ -224,10 +175,10 @@ def test_a_killed_workers_cells_go_on_with_no_alert_lost_or_doubled(nats_server,
     assert cells.owner(float(light_lats[0]), float(light_lons[0]), float(light_lats[1]), float(light_lons[1])) == uav_cell
     port = free_port()
     out = tmp_path / "alerts.jsonl"
-    workers = {name: start(name, "worker", "--nats", nats_server.url, "--name", name, "--set", "predictor=cv")
+    workers = {name: start_cli(name, "worker", "--nats", nats_server.url, "--name", name, "--set", "predictor=cv")
                for name in WORKERS}
-    gateway = start("gateway", "gateway", "--connect", f"udpin:127.0.0.1:{port}", "--nats", nats_server.url)
-    consumer = start("alerts", "alerts", "--nats", nats_server.url, "--out", str(out))
+    gateway = start_cli("gateway", "gateway", "--connect", f"udpin:127.0.0.1:{port}", "--nats", nats_server.url)
+    consumer = start_cli("alerts", "alerts", "--nats", nats_server.url, "--out", str(out))
     for name, worker in workers.items():
         worker.wait_for(f"worker {name} ready")
     gateway.wait_for("listening on")

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import signal
 import struct
 import subprocess
@@ -51,52 +50,16 @@ WAIT_S = 300.0
 TAKEOVER_S = 10.0  # lease_s 5 and the 1 s scan, with room for the server's expiry timer
 
 
-class WorkerProcess:
-    """A `utm-predict worker` process, its log in a file (a full pipe never blocks it)."""
-
-    def __init__(self, url: str, name: str, log_path: Path) -> None:
-        self.name = name
-        self.log_path = log_path
-        self._log = open(log_path, "w")
-        args = ["worker", "--nats", url, "--name", name, *(a for s in SETTINGS for a in ("--set", s))]
-        self.process = subprocess.Popen([sys.executable, "-m", "utm_predict.cli", *args], cwd=ROOT,
-                                        stdout=subprocess.DEVNULL, stderr=self._log,
-                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
-
-    @property
-    def log(self) -> str:
-        return self.log_path.read_text()
-
-    def wait_for(self, text: str) -> None:
-        deadline = time.monotonic() + WAIT_S
-        while text not in self.log:
-            assert self.process.poll() is None, f"worker {self.name} exited\n{self.log}"
-            assert time.monotonic() < deadline, f"worker {self.name} never logged {text!r}\n{self.log}"
-            time.sleep(0.1)
-
-    def stop(self, sig: int = signal.SIGINT) -> int:
-        if self.process.poll() is None:
-            self.process.send_signal(sig)
-        code = self.process.wait(WAIT_S)
-        self._log.close()
-        return code
-
-
 @pytest.fixture
-def start_worker(nats_server, tmp_path):
-    started: list[WorkerProcess] = []
-
-    def start(name: str) -> WorkerProcess:
-        worker = WorkerProcess(nats_server.url, name, tmp_path / f"{name}.log")
-        started.append(worker)
+def start_worker(nats_server, start_cli):
+    """A function starting `utm-predict worker` as `name` on the test's server, returning once it is ready."""
+    def start(name: str):
+        worker = start_cli(name, "worker", "--nats", nats_server.url, "--name", name,
+                           *(a for s in SETTINGS for a in ("--set", s)))
         worker.wait_for(f"worker {name} ready")
         return worker
 
-    yield start
-    for worker in started:
-        if worker.process.poll() is None:
-            worker.process.kill()
-            worker.process.wait()
+    return start
 
 
 def _cfg() -> config.Config:
@@ -221,7 +184,7 @@ def test_a_worker_publishes_the_replays_alerts_of_a_recording_over_two_cells(nat
     published = asyncio.run(read_alerts(nats_server.url, cells))
     assert _compared(published) == _compared(expected)
 
-    assert worker.stop() == 0
+    assert worker.stop(signal.SIGINT) == 0
     assert "stopped: " in worker.log
     assert asyncio.run(lease_holders(nats_server.url)) == {}, "a stopped worker releases its leases"
 
@@ -267,7 +230,7 @@ def test_a_killed_workers_cells_are_leased_again_within_the_lease_and_a_scan(nat
     assert took_s < TAKEOVER_S, f"the killed worker's cells were leased again after {took_s:.1f} s"
     for cell in orphaned:
         workers[survivor].wait_for(f"took cell {cell}")
-    assert workers[survivor].stop() == 0
+    assert workers[survivor].stop(signal.SIGINT) == 0
 
 
 @pytest.mark.slow
@@ -289,7 +252,7 @@ def test_an_unreadable_envelope_is_skipped_and_counted_and_the_worker_goes_on(na
 
     asyncio.run(send())
     assert asyncio.run(read_alerts(nats_server.url, {cell})) == []  # its end marker came: it went on
-    assert worker.stop() == 0
+    assert worker.stop(signal.SIGINT) == 0
     assert "stopped: cells held 0, messages 5, skipped 3," in worker.log, worker.log
 
 
@@ -319,7 +282,7 @@ def test_cells_taken_over_midway_publish_each_alert_of_the_replay_once(nats_serv
     asyncio.run(publish(nats_server.url, routed[half:]))
     published = asyncio.run(read_alerts(nats_server.url, cells))
     assert _compared(published) == _compared(expected), "each alert line once: none lost, none twice"
-    assert second.stop() == 0
+    assert second.stop(signal.SIGINT) == 0
     suppressed = int(second.log.split("suppressed during rebuild ")[-1].split(",")[0])
     assert suppressed > 0, "the events the killed worker had published are not published again"
 
