@@ -89,14 +89,20 @@ def test_one_cycle_rota_is_the_fresh_prediction():
     np.testing.assert_array_equal(served.samples_m, daemon.cycle.frame_map.to_enu(fresh))
 
 
-def test_straight_flying_scene_is_served_its_last_prediction_between_due_cycles():
-    every = 4
+def _to_the_due_cycle_before_a_reuse(every: int = 4):
+    """A pair flown up to and through the due cycle just before its first reused one: (daemon, traffic,
+    the pair's ids, the reused cycle's second, the due cycle's prediction)."""
     daemon, traffic = _daemon(every), Traffic()
     ids = _pair(traffic)
     reuse_at = _first_reuse_second(daemon, ids[0], every)
     for second in range(reuse_at - 1):
         traffic.report(daemon, second)
-    before = _cycle(daemon, traffic, reuse_at - 1)  # due: predicted afresh
+    due = _cycle(daemon, traffic, reuse_at - 1)  # predicted afresh
+    return daemon, traffic, ids, reuse_at, due
+
+
+def test_straight_flying_scene_is_served_its_last_prediction_between_due_cycles():
+    daemon, traffic, ids, reuse_at, before = _to_the_due_cycle_before_a_reuse()
     after = _cycle(daemon, traffic, reuse_at)
     reuse = daemon.cycle.scene_predictions
     assert (reuse.scenes_predicted, reuse.scenes_reused) == (1, 1)
@@ -109,13 +115,7 @@ def test_straight_flying_scene_is_served_its_last_prediction_between_due_cycles(
 
 
 def test_turning_aircraft_strays_and_its_scene_is_predicted_afresh_at_once():
-    every = 4
-    daemon, traffic = _daemon(every), Traffic()
-    ids = _pair(traffic)
-    reuse_at = _first_reuse_second(daemon, ids[0], every)
-    for second in range(reuse_at - 1):
-        traffic.report(daemon, second)
-    _cycle(daemon, traffic, reuse_at - 1)
+    daemon, traffic, ids, reuse_at, _ = _to_the_due_cycle_before_a_reuse()
     traffic.turn(ids[1], reuse_at - 1, 90.0)  # a hard break to the right, in the second before a reused cycle
     after = _cycle(daemon, traffic, reuse_at)
     reuse = daemon.cycle.scene_predictions
