@@ -35,6 +35,7 @@ from utm_predict.offline.evaluation import evaluate
 from utm_predict.offline.trajair import SUBSETS, Windows, concatenate, load_windows
 from utm_predict.predict.base import PastBatch
 from utm_predict.predict.gmrnet import GMRNetPredictor
+from utm_predict.predict import parallel
 from utm_predict.predict.guide import INPUT_CLAMP, GuideNet
 from utm_predict.predict.registry import load_predictor
 
@@ -47,6 +48,36 @@ def tcn_input(net: GuideNet, past_km: np.ndarray) -> torch.Tensor:
     relative = (past - past[:, -1:]) / net.relative_scale
     absolute = (past - net.absolute_centre) / net.absolute_scale
     return torch.cat([relative, absolute], dim=-1).clamp(-INPUT_CLAMP, INPUT_CLAMP).transpose(1, 2).contiguous()
+
+
+class PaddedBlock(nn.Module):
+    """A TCN block as a zero-left-padded `nn.Conv1d` pair on (N, C, T): how the guide network ran
+    before its time-major convolution, and the layout the compilers and quantizers take."""
+
+    def __init__(self, block: nn.Module) -> None:
+        super().__init__()
+        self.conv1, self.conv2, self.skip = block.conv1, block.conv2, block.skip
+        self.pad = (self.conv1.kernel_size[0] - 1) * self.conv1.dilation[0]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = torch.relu(self.conv1(nn.functional.pad(x, (self.pad, 0))))
+        h = torch.relu(self.conv2(nn.functional.pad(h, (self.pad, 0))))
+        return torch.relu(h + self.skip(x))
+
+
+def padded(tcn: nn.Sequential) -> nn.Sequential:
+    return nn.Sequential(*(PaddedBlock(block) for block in tcn))
+
+
+class ConvLayout(nn.Module):
+    """Runs a (N, C, T) TCN where the guide network hands over time-major (T, N, C) tensors."""
+
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.inner(x.permute(1, 2, 0).contiguous()).permute(2, 0, 1)
 
 
 class OnnxTCN(nn.Module):
@@ -120,7 +151,7 @@ def static_int8(tcn: nn.Module, calibration: torch.Tensor, float_modules: tuple[
 
 
 def backends(calibration: torch.Tensor, example: torch.Tensor) -> dict[str, Callable[[nn.Module], nn.Module]]:
-    """name → builds the replacement TCN from the eager one (float32, 1 thread throughout)."""
+    """name → builds the replacement TCN from the shipped time-major one (float32, 1 thread throughout)."""
     def script(tcn):
         with torch.inference_mode():
             return torch.jit.freeze(torch.jit.script(copy.deepcopy(tcn).eval()))
@@ -132,8 +163,7 @@ def backends(calibration: torch.Tensor, example: torch.Tensor) -> dict[str, Call
     def dynamic_linear(tcn):
         return torch.ao.quantization.quantize_dynamic(Im2colTCN(tcn).eval(), {nn.Linear}, dtype=torch.qint8)
 
-    return {
-        "eager": lambda tcn: tcn,
+    built = {
         # The daemon's batch size changes every cycle: one dynamic-shape graph, not one per size.
         "compile": lambda tcn: torch.compile(tcn, dynamic=True),
         "compile-max-autotune": lambda tcn: torch.compile(tcn, dynamic=True, mode="max-autotune-no-cudagraphs"),
@@ -145,8 +175,15 @@ def backends(calibration: torch.Tensor, example: torch.Tensor) -> dict[str, Call
         # Only the three 256 × 256 convolutions (nearly all the TCN's work) in int8.
         "int8-static-conv-256": lambda tcn: static_int8(tcn, calibration, WIDE_FLOAT_MODULES),
     }
+    # Each of these starts from the padded convolutions, as the tools take them.
+    return {"time-major": lambda tcn: tcn, "padded-conv1d": lambda tcn: ConvLayout(padded(tcn)),
+            **{name: (lambda build: lambda tcn: ConvLayout(build(padded(tcn))))(build)
+               for name, build in built.items()}}
 
 
+# The backends run on one thread, as the daemon's torch does; "time-major" also runs split across
+# every usable core (`predict.parallel`, the daemon's default).
+THREADED = "time-major-threads"
 APPROXIMATE = ("int8-dynamic-im2col-linear", "int8-static-conv", "int8-static-conv-256")
 WIDE_FLOAT_MODULES = ("0.conv1", "0.skip", "2.conv1", "2.conv2", "2.skip")
 
@@ -167,8 +204,8 @@ def main() -> None:
     args = parser.parse_args()
     warnings.filterwarnings("ignore")  # the quantization and ONNX APIs' deprecation notices
 
-    eager = load_predictor("gmrnet")  # sets the daemon's one intra-op thread
-    assert isinstance(eager, GMRNetPredictor)
+    shipped = load_predictor("gmrnet")  # sets the daemon's one intra-op thread
+    assert isinstance(shipped, GMRNetPredictor)
     validation = pooled_windows(args.data, "validation")
     rng = np.random.default_rng(0)
     chosen = np.sort(rng.choice(len(validation), args.aircraft, replace=False))
@@ -176,20 +213,22 @@ def main() -> None:
     scored = validation.subset(np.sort(rng.choice(len(validation), min(args.validation_windows, len(validation)),
                                                   replace=False)))
     fit = pooled_windows(args.data, "fit")
-    calibration = tcn_input(eager.net, fit.past[np.random.default_rng(1).choice(len(fit), 4000, replace=False)])
-    example = tcn_input(eager.net, batch.positions)
+    calibration = tcn_input(shipped.net, fit.past[np.random.default_rng(1).choice(len(fit), 4000, replace=False)])
+    example = tcn_input(shipped.net, batch.positions)
+    parallel.set_threads(1)
     with torch.inference_mode():
-        reference = eager.predict(batch, args.samples, np.random.default_rng(0))
+        reference = shipped.predict(batch, args.samples, np.random.default_rng(0))
 
     built = backends(calibration, example)
     ready: dict[str, tuple[GMRNetPredictor, float, np.ndarray]] = {}
     failed: dict[str, str] = {}
-    for name in args.backend or list(built):
-        predictor = copy.copy(eager)
-        predictor.net = copy.deepcopy(eager.net)  # only its TCN is replaced
+    for name in args.backend or [*built, THREADED]:
+        predictor = copy.copy(shipped)
+        predictor.net = copy.deepcopy(shipped.net)  # only its TCN is replaced
+        parallel.set_threads(0 if name == THREADED else 1)
         started = time.perf_counter()
         try:
-            predictor.net.tcn = built[name](predictor.net.tcn)
+            predictor.net.tcn = built["time-major" if name == THREADED else name](predictor.net.tcn)
             first = predictor.predict(batch, args.samples, np.random.default_rng(0))
         except Exception as exc:  # a backend that cannot run here is reported, not fatal
             failed[name] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"
@@ -200,30 +239,32 @@ def main() -> None:
     times: dict[str, list[float]] = {name: [] for name in ready}
     for _ in range(args.repeats):
         for name, (predictor, _, _) in ready.items():
+            parallel.set_threads(0 if name == THREADED else 1)
             started = time.perf_counter()
             predictor.predict(batch, args.samples, rng)
             times[name].append(1e3 * (time.perf_counter() - started))
+    parallel.set_threads(1)
 
     print(f"{args.aircraft} validation windows in scenes of {args.per_scene} × {args.samples} samples, "
-          f"torch {torch.__version__}, {torch.get_num_threads()} thread; per call after one warm-up, "
-          f"{args.repeats} calls each, round-robin")
-    print("| backend | one-time s | median ms | p90 ms | samples off > 1 m | max |Δ sample| m | val ADE km (Δ vs eager) |")
+          f"torch {torch.__version__}, {torch.get_num_threads()} intra-op thread ({THREADED}: the batch split "
+          f"across {parallel.usable_cores()} threads); per call after one warm-up, {args.repeats} calls each, "
+          f"round-robin; samples compared with time-major's, the shipped code's")
+    print("| backend | one-time s | median ms | p90 ms | samples off > 1 m | max |Δ sample| m | val ADE km (Δ vs time-major) |")
     print("|---|---|---|---|---|---|---|")
-    reference_ade = None
+    reference_ade = evaluate(shipped, scored, args.samples, np.random.default_rng(0), progress=False).ade_1hz
     for name, (predictor, one_time, first) in ready.items():
         # A guide a float rounding away can pick another mixture component: that sample then differs
         # by a whole component, so the share of samples that moved says more than the largest move.
         moved_m = 1e3 * np.abs(first - reference).max(axis=(2, 3))
         ade = ""
-        if name == "eager" or name in APPROXIMATE:
+        if name in ("time-major", "padded-conv1d", *APPROXIMATE):
             figure = evaluate(predictor, scored, args.samples, np.random.default_rng(0), progress=False).ade_1hz
-            if name == "eager":
-                reference_ade = figure
-            ade = f"{figure:.4f}" + (f" ({100 * (figure / reference_ade - 1):+.2f} %)" if reference_ade else "")
+            ade = f"{figure:.4f} ({100 * (figure / reference_ade - 1):+.2f} %)"
         print(f"| {name} | {one_time:.1f} | {np.median(times[name]):.0f} | {np.percentile(times[name], 90):.0f} "
               f"| {100 * np.mean(moved_m > 1.0):.2f} % | {moved_m.max():.3g} | {ade} |", flush=True)
     for name, reason in failed.items():
         print(f"| {name} | failed: {reason} | | | | | |")
+
 
 if __name__ == "__main__":
     main()

@@ -241,10 +241,12 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
     if network is not None:
         per_cycle = sum(used_by == daemon.cycle.predictor.name for used_by in prediction.predictor_of.values())
         tcn = tcn_limit(network, per_cycle)
-        print(f"  prediction: {per_cycle} aircraft through the network in the last cycle; its TCN {tcn['macs'] / 1e9:.2f} G "
-              f"multiply-adds, alone {tcn['tcn_s'] * 1000:.1f} ms ({tcn['macs'] / tcn['tcn_s'] / 1e9:.1f} G/s); "
+        print(f"  prediction: {per_cycle} aircraft through the network in the last cycle; its TCN "
+              f"{tcn['macs'] / 1e9:.2f} G multiply-adds ({tcn['padded_macs'] / 1e9:.2f} G with the padding's "
+              f"zeros), on one thread {tcn['tcn_s'] * 1000:.1f} ms ({tcn['macs'] / tcn['tcn_s'] / 1e9:.1f} G/s); "
               f"bare matrix products of the same shapes {tcn['gemm_s'] * 1000:.1f} ms; TCN / matrix products "
-              f"{tcn['tcn_s'] / tcn['gemm_s']:.2f}", flush=True)
+              f"{tcn['tcn_s'] / tcn['gemm_s']:.2f}; split across {tcn['threads']} threads "
+              f"{tcn['parallel_s'] * 1000:.1f} ms", flush=True)
     median = np.median(np.array(stages[PAST_STEPS:]), axis=0)
     return (np.array(durations[PAST_STEPS:]), dict(zip(("predict", "broad", "narrow", "alerts"), median)),
             int(np.median(pairs[PAST_STEPS:])),
@@ -253,16 +255,26 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
 
 
 def tcn_limit(network, n_aircraft: int, repeats: int = 5) -> dict[str, float]:
-    """The guide network's TCN on `n_aircraft` pasts: its multiply-adds, its time alone, and the time
-    of bare matrix products of the same shapes (each convolution as one GEMM over its taps), in
-    this process: the TCN's distance from its limit on this machine."""
+    """The guide network's TCN on `n_aircraft` pasts, on one thread: its multiply-adds (those a
+    zero-padded convolution would do, and those with a real input, which it does), its time alone,
+    and the time of bare matrix products of the shapes it runs (one GEMM per convolution tap
+    over the steps the tap reaches), in this process: the TCN's distance from its limit here.
+    Then the time of its features split across the prediction threads (`predict.parallel`)."""
     import torch
 
+    from utm_predict.predict import parallel
+
     convs = [m for m in network.tcn.modules() if isinstance(m, torch.nn.Conv1d)]
-    macs = sum(c.out_channels * c.in_channels * c.kernel_size[0] for c in convs) * PAST_STEPS * n_aircraft
-    x = torch.randn(n_aircraft, convs[0].in_channels, PAST_STEPS)
-    products = [(torch.randn(n_aircraft * PAST_STEPS, c.in_channels * c.kernel_size[0]),
-                 torch.randn(c.in_channels * c.kernel_size[0], c.out_channels)) for c in convs]
+    padded_macs = sum(c.out_channels * c.in_channels * c.kernel_size[0] for c in convs) * PAST_STEPS * n_aircraft
+    reached = [(c, PAST_STEPS - c.dilation[0] * (c.kernel_size[0] - 1 - tap)) for c in convs
+               for tap in range(c.kernel_size[0])]
+    reached = [(c, steps) for c, steps in reached if steps > 0]
+    macs = sum(c.out_channels * c.in_channels * steps for c, steps in reached) * n_aircraft
+    x = torch.randn(PAST_STEPS, n_aircraft, convs[0].in_channels)
+    features_in = torch.randn(n_aircraft, PAST_STEPS, convs[0].in_channels)
+    # Into preallocated outputs, as the TCN adds each tap into its layer's output.
+    products = [(torch.randn(n_aircraft * steps, c.in_channels), torch.randn(c.in_channels, c.out_channels),
+                 torch.empty(n_aircraft * steps, c.out_channels)) for c, steps in reached]
 
     def best(run) -> float:
         times = []
@@ -274,8 +286,10 @@ def tcn_limit(network, n_aircraft: int, repeats: int = 5) -> dict[str, float]:
 
     with torch.inference_mode():
         tcn_s = best(lambda: network.tcn(x))
-        gemm_s = best(lambda: [a @ b for a, b in products])
-    return {"macs": macs, "tcn_s": tcn_s, "gemm_s": gemm_s}
+        gemm_s = best(lambda: [torch.mm(a, b, out=out) for a, b, out in products])
+        parallel_s = best(lambda: parallel.by_rows(network.track_features, features_in))
+    return {"macs": macs, "padded_macs": padded_macs, "tcn_s": tcn_s, "gemm_s": gemm_s,
+            "parallel_s": parallel_s, "threads": parallel.threads()}
 
 
 def rss_mib() -> float:

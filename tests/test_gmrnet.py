@@ -13,7 +13,7 @@ from utm_predict.offline.evaluation import evaluate
 from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict.base import FUTURE_STEPS, PastBatch
 from utm_predict.predict.gmrnet import GMRNetPredictor, GMRNetSettings, TrajAirNetPredictor, load_gmrnet
-from utm_predict.predict.guide import GuideConfig, GuideNet, integrate_accelerations
+from utm_predict.predict.guide import GuideConfig, GuideNet, causal_conv, integrate_accelerations
 from utm_predict.offline.guide_training import GMRNetTrainingOptions, WindowTensors, scene_batches, split_by_scene
 from utm_predict.predict.registry import load_predictor
 
@@ -66,6 +66,23 @@ def test_zero_acceleration_is_constant_velocity_from_the_measured_past(output_st
     t = torch.arange(1, output_steps + 1) * step
     expected = torch.stack([0.4 + 0.04 * t, torch.zeros_like(t), torch.full_like(t, 0.6, dtype=torch.float)], -1)
     assert torch.allclose(guide, expected.expand_as(guide), atol=1e-5)
+
+
+@pytest.mark.parametrize("kernel, dilation", [(4, 1), (4, 2), (4, 4), (1, 1), (3, 8)])
+def test_causal_convolution_is_the_left_padded_convolution(kernel, dilation):
+    """The time-major convolution skips the padding's zeros: the same sums, and the same gradients."""
+    torch.manual_seed(0)
+    conv = torch.nn.Conv1d(5, 7, kernel, dilation=dilation).double()
+    x = torch.randn(9, 5, 11, dtype=torch.float64, requires_grad=True)
+    padded = torch.nn.functional.conv1d(torch.nn.functional.pad(x, ((kernel - 1) * dilation, 0)), conv.weight,
+                                        conv.bias, dilation=dilation)
+    ours = causal_conv(x.permute(2, 0, 1), conv).permute(1, 2, 0)
+    np.testing.assert_allclose(ours.detach().numpy(), padded.detach().numpy(), rtol=0, atol=1e-12)
+    weights = torch.randn_like(padded)
+    expected = torch.autograd.grad((padded * weights).sum(), (x, conv.weight, conv.bias))
+    got = torch.autograd.grad((ours * weights).sum(), (x, conv.weight, conv.bias))
+    for e, g in zip(expected, got):
+        np.testing.assert_allclose(g.numpy(), e.numpy(), rtol=0, atol=1e-12)
 
 
 def test_stage_shapes_on_a_tiny_scene(windows):

@@ -235,6 +235,8 @@ class Prediction(Settings):
     stray_sigmas: Number = Field(gt=0.0, description="a reused scene is predicted afresh when a member is farther "
                                                      "from its samples' mean than this many Kalman measurement "
                                                      "noise sigmas (tracking), horizontally or vertically")
+    threads: Whole = Field(ge=0, description="threads a learned model's prediction of one cycle is split across, "
+                                             "each on its own aircraft; 0: every core the process may use")
 
 
 class Config(Settings):
@@ -264,7 +266,8 @@ class Config(Settings):
     web: Web = Field(description="the live traffic page")
     links: dict[Text, Link] = Field(description="by connection string: what a link may carry, how it is signed")
     rate_caps: RateCapsConfig = Field(description="messages a second a link and a sender may bring")
-    prediction: Prediction = Field(description="reuse of a scene's last learned prediction between cycles")
+    prediction: Prediction = Field(description="reuse of a scene's last learned prediction between cycles, "
+                                                "and the threads prediction runs on")
     cluster: Cluster = Field(description="more than one machine on NATS JetStream")
 
     @field_validator("connect", mode="before")

@@ -21,6 +21,7 @@ from utm_predict.alerts import AlertEvent, AlertManager, Sink
 from utm_predict.config import Config
 from utm_predict.conflict import ConflictDetector, ConflictSet
 from utm_predict.core import AircraftId
+from utm_predict.predict import parallel
 from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor
 from utm_predict.predict.cv import ConstantVelocityPredictor
 from utm_predict.predict.domain import GuardedPredictor
@@ -272,6 +273,7 @@ class Cycle:
         # A model sees the traffic in the frame it was trained in; cv in the configured site's.
         self.frame_map = geo.FrameMap.between(site.local_frame(), (card.site if card else site).runway_frame())
         self.predictor = GuardedPredictor(model, card.domain if card else None)
+        parallel.set_threads(cfg.prediction.threads)
         self.card = card
         self.pipeline = AlertPipeline(cfg, sinks)
         self.extra_pipelines: list[AlertPipeline] = []

@@ -280,6 +280,9 @@ web:
 prediction:
   repredict_every: 4
   stray_sigmas: 3.0
+  # A learned model's aircraft are split across this many threads (one core each; torch's own
+  # intra-op threads stay at one). 0: every core the process may run on.
+  threads: 0
 
 # More than one machine (`gateway`, `worker`, `alerts`; `run` and `replay` ignore it).
 cluster:

@@ -28,6 +28,7 @@ from utm_predict.predict.domain import TRAJAIR_KBTP_CARD, ModelCard
 from utm_predict.predict.guide import GuideConfig, GuideNet
 from utm_predict.predict.mixture import (EMReport, GaussianMixture, LinearBasis, fit_gaussian_mixture,
                                          mixture_arrays, mixture_from_arrays)
+from utm_predict.predict.parallel import by_rows
 
 PAST_FEATURES = PAST_STEPS * 3
 GUIDE_SOURCES = ("prior", "mean", "posterior", "posterior_sample")
@@ -204,11 +205,6 @@ class GMRNetPredictor:
             self.basis_components = _tensor(basis.components)
             self.basis_mean = _tensor(basis.mean)
 
-    def guides(self, batch: PastBatch, z: torch.Tensor) -> torch.Tensor:
-        """(A, S, 12, 3) km guides for latents z (A, S, latent)."""
-        return self.net.sample(_tensor(batch.positions), _tensor(batch.wind), torch.as_tensor(batch.scene),
-                               z.shape[1], z=z)
-
     def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
         a = len(batch)
         with torch.inference_mode():
@@ -216,12 +212,19 @@ class GMRNetPredictor:
             uniform = torch.from_numpy(rng.random((a, n_samples), dtype=np.float32))
             noise = _draw_latent(rng, (a, n_samples, self.y_dim))
             past = _tensor(batch.positions)
-            guide_offsets = (self.guides(batch, z) - past[:, None, -1:]).reshape(a, n_samples, -1)
-            y = self.fast.sample_one(past.reshape(a, PAST_FEATURES), guide_offsets, uniform, noise)
-            if self.basis is not None:
-                y = y @ self.basis_components + self.basis_mean
+            context = self.net.context(past, _tensor(batch.wind), torch.as_tensor(batch.scene))
+            # Past the scene's attention each aircraft is on its own: its rows can run in parallel.
+            y = by_rows(self._sample_rows, context, past, z, uniform, noise)
             offsets = y.double().numpy().reshape(a, n_samples, FUTURE_STEPS, 3)
         return offsets + batch.positions[:, None, -1:, :]
+
+    def _sample_rows(self, context: torch.Tensor, past: torch.Tensor, z: torch.Tensor, uniform: torch.Tensor,
+                     noise: torch.Tensor) -> torch.Tensor:
+        """Each aircraft's guides (from latents z) and its 1 Hz future offsets drawn given them."""
+        a, n_samples = z.shape[:2]
+        guide_offsets = (self.net.decode(context, past, z) - past[:, None, -1:]).reshape(a, n_samples, -1)
+        y = self.fast.sample_one(past.reshape(a, PAST_FEATURES), guide_offsets, uniform, noise)
+        return y @ self.basis_components + self.basis_mean if self.basis is not None else y
 
     @staticmethod
     def training_guides(net: GuideNet, windows: Windows, source: str, draws: int, seed: int) -> np.ndarray:

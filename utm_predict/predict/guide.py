@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from utm_predict.predict.base import FUTURE_STEPS, PAST_STEPS
+from utm_predict.predict.parallel import by_rows
 
 RELATIVE_SCALE_KM = (0.4, 0.4, 0.05)  # ~10 s of pattern flight; a 500 ft/min climb over 20 s
 ABSOLUTE_CENTRE_KM = (0.0, 0.0, 0.6)  # runway threshold, pattern altitude
@@ -83,21 +84,40 @@ def integrate_accelerations(previous: torch.Tensor, present: torch.Tensor,
     return present.unsqueeze(-2) + torch.cumsum(velocity, dim=-2)
 
 
+def causal_conv(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+    """A dilated causal convolution on a time-major (T, N, C_in) tensor → (T, N, C_out).
+
+    The same sum as `conv` over the input left-padded with zeros, without the padding: each
+    tap adds one matrix product over the steps where it falls inside the window. Time-major,
+    the steps a tap reads (x[:T − shift]) and the steps it adds to (out[shift:]) are contiguous
+    blocks of rows, so each is one GEMM with no copy. Over 11 steps at dilations 1 and 2 about a
+    quarter of the padded convolution's products are with the padding's zeros.
+    """
+    steps, n, c_in = x.shape
+    kernel, dilation = conv.kernel_size[0], conv.dilation[0]
+    rows = x.reshape(steps * n, c_in)
+    out = conv.bias.expand(steps, n, conv.out_channels).contiguous()
+    for tap in range(kernel):
+        shift = dilation * (kernel - 1 - tap)
+        if shift < steps:
+            out[shift:].view(-1, conv.out_channels).addmm_(rows[:(steps - shift) * n], conv.weight[:, :, tap].t())
+    return out
+
+
 class CausalConvBlock(nn.Module):
-    """Two dilated causal convolutions with a residual connection (Bai et al.'s TCN block)."""
+    """Two dilated causal convolutions with a residual connection (Bai et al.'s TCN block), on
+    time-major (T, N, C) tensors. The weights are kept as `nn.Conv1d`s (the checkpoint's
+    layout); `causal_conv` applies them."""
 
     def __init__(self, c_in: int, c_out: int, kernel_size: int, dilation: int) -> None:
         super().__init__()
-        self.pad = (kernel_size - 1) * dilation
         self.conv1 = nn.Conv1d(c_in, c_out, kernel_size, dilation=dilation)
         self.conv2 = nn.Conv1d(c_out, c_out, kernel_size, dilation=dilation)
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # left padding only: step t sees steps ≤ t
-        h = torch.relu(self.conv1(nn.functional.pad(x, (self.pad, 0))))
-        h = torch.relu(self.conv2(nn.functional.pad(h, (self.pad, 0))))
-        return torch.relu(h + self.skip(x))
+        h = torch.relu(causal_conv(torch.relu(causal_conv(x, self.conv1)), self.conv2))
+        return torch.relu(h + (causal_conv(x, self.skip) if isinstance(self.skip, nn.Conv1d) else x))
 
 
 class SceneAttention(nn.Module):
@@ -184,10 +204,14 @@ class GuideNet(nn.Module):
         relative = (past - past[:, -1:]) / self.relative_scale
         absolute = (past - self.absolute_centre) / self.absolute_scale
         x = torch.cat([relative, absolute], dim=-1).clamp(-INPUT_CLAMP, INPUT_CLAMP)
-        track = self.tcn(x.transpose(1, 2)).flatten(1)
+        track = by_rows(self.track_features, x)
         weather = self.wind_cnn((wind / WIND_SCALE_MS).transpose(1, 2))
         own = torch.cat([track, weather], dim=1)
         return torch.cat([own, self.attention(own, scene)], dim=1)
+
+    def track_features(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, 11, 6) scaled past → (N, C·11) TCN features, flattened channel-major as trained."""
+        return self.tcn(x.transpose(0, 1).contiguous()).permute(1, 2, 0).flatten(1)
 
     def encode(self, context: torch.Tensor, past: torch.Tensor, target: torch.Tensor):
         """Posterior mean and log-variance of z given the true target points."""
