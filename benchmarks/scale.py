@@ -78,6 +78,18 @@ class TiledAirfields:
     def by_model(self, batch: PastBatch, complete: np.ndarray, classes) -> np.ndarray:
         return self.guarded.by_model(self.local(batch)[0], complete, classes)
 
+    @property
+    def scene_model(self) -> bool:
+        return self.guarded.scene_model
+
+    def own_features(self, batch: PastBatch) -> np.ndarray:
+        return self.guarded.own_features(self.local(batch)[0])
+
+    def predict_members(self, batch: PastBatch, own: np.ndarray, wanted: np.ndarray, n_samples: int,
+                        rng: np.random.Generator) -> np.ndarray:
+        local, offset = self.local(batch)
+        return self.guarded.predict_members(local, own, wanted, n_samples, rng) + offset[wanted][:, None, None]
+
     @staticmethod
     def local(batch: PastBatch) -> tuple[PastBatch, np.ndarray]:
         """The batch shifted onto KBTP, and each aircraft's (A, 3) km shift."""
@@ -233,10 +245,10 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
     print(f"  aircraft-cycles by predictor: {', '.join(f'{k} {v}' for k, v in used)}; "
           f"alerts raised {daemon.cycle.pipeline.events['raised']}; peak RSS over the cycles "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB", flush=True)
-    reuse = daemon.cycle.scene_predictions
+    reuse = daemon.cycle.reuse
     if reuse is not None:
-        print(f"  scene predictions: {reuse.scenes_predicted} fresh, {reuse.scenes_reused} reused "
-              f"(every {reuse.every} cycles at most; {reuse.aircraft_reused} aircraft-cycles reused)", flush=True)
+        print(f"  learned predictions: {reuse.aircraft_predicted} aircraft-cycles fresh, {reuse.aircraft_reused} "
+              f"reused (every {reuse.every} cycles at most)", flush=True)
     network = getattr(daemon.cycle.predictor.guarded.model, "net", None)
     if network is not None:
         per_cycle = sum(used_by == daemon.cycle.predictor.name for used_by in prediction.predictor_of.values())

@@ -1,4 +1,4 @@
-"""Reuse of a scene's last GMR-net prediction between cycles, through the daemon's tracker and cycle."""
+"""Reuse of an aircraft's last GMR-net prediction between cycles, through the daemon's tracker and cycle."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 from utm_predict import config
 from utm_predict.core import AircraftClass, AircraftId, Observation
-from utm_predict.cycle import is_due, scene_phase, scenes, shifted
+from utm_predict.cycle import is_due, rota_phase, scenes, shifted
 from utm_predict.daemon import Daemon
 from utm_predict.predict.base import PastBatch
 from utm_predict.predict.registry import load_predictor
@@ -64,11 +64,30 @@ def _pair(traffic: Traffic) -> list[AircraftId]:
     return [traffic.add(0xA00001, -1500.0, 0.0, 90.0), traffic.add(0xA00002, -1500.0, 1000.0, 90.0)]
 
 
-def _first_reuse_second(daemon: Daemon, key: AircraftId, every: int) -> int:
-    """A second after a due cycle that is itself not due."""
-    phase = np.array([scene_phase(key)])
-    due = [s for s in range(HISTORY_S + 1, HISTORY_S + 1 + every) if is_due(START + s, daemon.cfg.cycle_s, phase, every)[0]]
-    return due[0] + 1
+def _first_reuse_second(ids: list[AircraftId], every: int) -> int:
+    """The first second after the first prediction (at HISTORY_S - 1) at which none of `ids` is due."""
+    phases = np.array([rota_phase(a) for a in ids])
+    return next(s for s in range(HISTORY_S, HISTORY_S - 1 + every) if not is_due(START + s, 1.0, phases, every).any())
+
+
+class ModelSpy:
+    """Records what the cycle hands the model's scene interface, passing every call on to it."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.own: list[np.ndarray] = []  # features made, per call
+        self.members: list[tuple[PastBatch, np.ndarray, np.ndarray]] = []  # (batch, features, wanted) per call
+        predictor = daemon.cycle.predictor
+        own_features, predict_members = predictor.own_features, predictor.predict_members
+
+        def recorded_own(batch):
+            self.own.append(own_features(batch))
+            return self.own[-1]
+
+        def recorded_members(batch, own, wanted, n_samples, rng):
+            self.members.append((batch, own.copy(), wanted.copy()))
+            return predict_members(batch, own, wanted, n_samples, rng)
+
+        predictor.own_features, predictor.predict_members = recorded_own, recorded_members
 
 
 def test_one_cycle_rota_is_the_fresh_prediction():
@@ -78,7 +97,7 @@ def test_one_cycle_rota_is_the_fresh_prediction():
         traffic.report(daemon, second)
     snapshot = daemon.ingest.snapshot(START + HISTORY_S - 1)
     served = daemon.cycle.predict(snapshot, daemon.ingest.wind_ms)
-    assert daemon.cycle.scene_predictions is None
+    assert daemon.cycle.reuse is None
 
     past_km = daemon.cycle.frame_map.to_model(snapshot.positions)
     wind = np.zeros((len(snapshot.ids), past_km.shape[1], 2))
@@ -89,23 +108,26 @@ def test_one_cycle_rota_is_the_fresh_prediction():
     np.testing.assert_array_equal(served.samples_m, daemon.cycle.frame_map.to_enu(fresh))
 
 
-def _to_the_due_cycle_before_a_reuse(every: int = 4):
-    """A pair flown up to and through the due cycle just before its first reused one: (daemon, traffic,
-    the pair's ids, the reused cycle's second, the due cycle's prediction)."""
+def _to_the_cycle_before_a_reuse(every: int = 4):
+    """A pair flown up to and through its first prediction, the cycle just before one where both are
+    reused: (daemon, traffic, the pair's ids, the reused cycle's second, the first prediction, a spy on
+    the model)."""
     daemon, traffic = _daemon(every), Traffic()
     ids = _pair(traffic)
-    reuse_at = _first_reuse_second(daemon, ids[0], every)
+    spy = ModelSpy(daemon)
+    reuse_at = _first_reuse_second(ids, every)
     for second in range(reuse_at - 1):
         traffic.report(daemon, second)
-    due = _cycle(daemon, traffic, reuse_at - 1)  # predicted afresh
-    return daemon, traffic, ids, reuse_at, due
+    first = _cycle(daemon, traffic, reuse_at - 1)  # predicted afresh
+    return daemon, traffic, ids, reuse_at, first, spy
 
 
-def test_straight_flying_scene_is_served_its_last_prediction_between_due_cycles():
-    daemon, traffic, ids, reuse_at, before = _to_the_due_cycle_before_a_reuse()
+def test_straight_flying_aircraft_are_served_their_last_prediction_between_due_cycles():
+    daemon, traffic, ids, reuse_at, before, spy = _to_the_cycle_before_a_reuse()
     after = _cycle(daemon, traffic, reuse_at)
-    reuse = daemon.cycle.scene_predictions
-    assert (reuse.scenes_predicted, reuse.scenes_reused) == (1, 1)
+    reuse = daemon.cycle.reuse
+    assert (reuse.aircraft_predicted, reuse.aircraft_reused) == (2, 2)
+    assert len(spy.members) == 1  # nothing went through the network the second time
     assert after.predictor_of == {ids[0]: "gmrnet", ids[1]: "gmrnet"}
     # The same futures one second on: the last one's second point is now the first.
     np.testing.assert_allclose(after.samples_m[:, :, :-1], before.samples_m[:, :, 1:], atol=1e-6)
@@ -114,52 +136,62 @@ def test_straight_flying_scene_is_served_its_last_prediction_between_due_cycles(
     assert np.all(start_m < 60.0)
 
 
-def test_turning_aircraft_strays_and_its_scene_is_predicted_afresh_at_once():
-    daemon, traffic, ids, reuse_at, _ = _to_the_due_cycle_before_a_reuse()
+def test_a_turning_aircraft_strays_and_alone_is_predicted_afresh_attending_to_its_neighbour():
+    daemon, traffic, ids, reuse_at, _, spy = _to_the_cycle_before_a_reuse()
     traffic.turn(ids[1], reuse_at - 1, 90.0)  # a hard break to the right, in the second before a reused cycle
     after = _cycle(daemon, traffic, reuse_at)
-    reuse = daemon.cycle.scene_predictions
-    assert (reuse.scenes_predicted, reuse.scenes_reused) == (2, 0)
+    reuse = daemon.cycle.reuse
+    assert (reuse.aircraft_predicted, reuse.aircraft_reused) == (3, 1)
     # The fresh prediction follows the new heading (south) within the first ten seconds.
     heading_south = after.samples_m[1, :, 9].mean(axis=0) - after.positions_m[1]
     assert heading_south[1] < -100.0
+    # Only the turning aircraft's features were made anew; it attended to its neighbour through the
+    # features the neighbour's standing prediction was made with.
+    assert [len(f) for f in spy.own] == [2, 1]
+    batch, own, wanted = spy.members[-1]
+    assert wanted.tolist() == [False, True] and len(batch) == 2
+    np.testing.assert_array_equal(own[0], spy.own[0][0])
+    np.testing.assert_array_equal(own[1], spy.own[1][0])
 
 
-def test_membership_change_forces_a_fresh_prediction():
+def test_a_newcomer_is_predicted_afresh_and_the_others_keep_their_predictions():
     every = 4
     daemon, traffic = _daemon(every), Traffic()
     ids = _pair(traffic)
+    spy = ModelSpy(daemon)
     newcomer = AircraftId.adsb(0xA00003)
-    served = []  # per cycle: the newcomer's predictor, whether the scene was predicted afresh, whether it was due
+    served = []  # per cycle: the newcomer's predictor, and which aircraft were predicted afresh
     for second in range(NEWCOMER_FROM_S + HISTORY_S + 2 * every):
         if second == NEWCOMER_FROM_S:  # first heard now: predicted by cv until it has 11 s of history
             traffic.add(0xA00003, -1500.0, -1000.0, 90.0)
         if second < HISTORY_S - 1:
             traffic.report(daemon, second)
             continue
-        before = daemon.cycle.scene_predictions.scenes_predicted
+        calls = len(spy.members)
         prediction = _cycle(daemon, traffic, second)
-        due = is_due(START + second, daemon.cfg.cycle_s, np.array([scene_phase(ids[0])]), every)[0]
-        served.append((prediction.predictor_of.get(newcomer), daemon.cycle.scene_predictions.scenes_predicted > before,
-                       due))
-    joined = [i for i, (used, _, _) in enumerate(served) if used == "gmrnet"][0]
-    assert served[joined - 1][0] == "cv"
-    _, fresh, due = served[joined]
-    assert not due and fresh
-    assert any(not fresh for _, fresh, _ in served[:joined])  # the two alone were served reused predictions before
+        fresh = set()
+        if len(spy.members) > calls:
+            batch, _, wanted = spy.members[-1]
+            fresh = {a for a, w in zip(sorted(prediction.predictor_of), wanted) if w}
+        served.append((second, prediction.predictor_of.get(newcomer), fresh))
+    joined = [i for i, (_, used, _) in enumerate(served) if used == "gmrnet"][0]
+    assert served[joined - 1][1] == "cv"
+    second, _, fresh = served[joined]
+    due = {a for a in ids if is_due(START + second, 1.0, np.array([rota_phase(a)]), every)[0]}
+    assert fresh == {newcomer} | due  # the pair's standing predictions were not thrown away
 
 
 def test_phase_is_the_same_in_every_process():
-    code = ("from utm_predict.core import AircraftId; from utm_predict.cycle import scene_phase; "
-            "print(scene_phase(AircraftId.adsb(0xA00001)))")
+    code = ("from utm_predict.core import AircraftId; from utm_predict.cycle import rota_phase; "
+            "print(rota_phase(AircraftId.adsb(0xA00001)))")
     phases = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                              env={"PYTHONHASHSEED": seed}).stdout.strip() for seed in ("1", "2")}
-    assert phases == {str(scene_phase(AircraftId.adsb(0xA00001)))}
+    assert phases == {str(rota_phase(AircraftId.adsb(0xA00001)))}
 
 
 def test_rota_depends_on_the_traffic_alone():
-    # Without strays (whose test reads the samples) the cycles a scene is predicted at follow from its
-    # smallest aircraft id alone, whatever the sampling seed: its due cycles.
+    # Without strays (whose test reads the samples) the cycles an aircraft is predicted at follow from
+    # its id alone, whatever the sampling seed: its due cycles.
     every = 3
     runs = []
     for seed in (0, 7):
@@ -170,11 +202,12 @@ def test_rota_depends_on_the_traffic_alone():
         _cycle(daemon, traffic, HISTORY_S - 1)
         fresh = []
         for second in range(HISTORY_S, HISTORY_S + 9):
-            before = daemon.cycle.scene_predictions.scenes_predicted
+            before = daemon.cycle.reuse.aircraft_predicted
             _cycle(daemon, traffic, second)
-            fresh.append(daemon.cycle.scene_predictions.scenes_predicted > before)
+            fresh.append(daemon.cycle.reuse.aircraft_predicted - before)
         runs.append(fresh)
-    due = is_due(START + np.arange(HISTORY_S, HISTORY_S + 9), 1.0, np.array([scene_phase(ids[0])]), every)
+    seconds = START + np.arange(HISTORY_S, HISTORY_S + 9)
+    due = sum(is_due(seconds, 1.0, np.array([rota_phase(a)]), every).astype(int) for a in ids)
     assert runs[0] == runs[1] == due.tolist()
 
 

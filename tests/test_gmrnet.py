@@ -12,6 +12,7 @@ from utm_predict.offline.trajair import Windows
 from utm_predict.offline.evaluation import evaluate
 from utm_predict.predict import checkpoint as ckpt
 from utm_predict.predict.base import FUTURE_STEPS, PastBatch
+from utm_predict.predict import parallel
 from utm_predict.predict.gmrnet import GMRNetPredictor, GMRNetSettings, TrajAirNetPredictor, load_gmrnet
 from utm_predict.predict.guide import GuideConfig, GuideNet, causal_conv, integrate_accelerations
 from utm_predict.offline.guide_training import GMRNetTrainingOptions, WindowTensors, scene_batches, split_by_scene
@@ -217,3 +218,47 @@ def test_shipped_model_is_close_to_the_truth_on_real_windows(windows):
 def test_the_fit_defaults_and_the_train_option_defaults_are_the_shipped_models():
     shipped = load_predictor("gmrnet")
     assert shipped.settings == GMRNetSettings() == GMRNetTrainingOptions().mixture_settings()
+
+
+@pytest.mark.parametrize("name", ["gmrnet", "trajair1"])
+def test_members_predicted_from_their_features_are_the_whole_prediction(name, windows):
+    """`predict` is `predict_members` over every row with the features made now."""
+    predictor = load_predictor(name)
+    batch = windows.batch()
+    whole = predictor.predict(batch, 3, np.random.default_rng(5))
+    every = predictor.predict_members(batch, predictor.own_features(batch), np.ones(len(batch), bool), 3,
+                                      np.random.default_rng(5))
+    np.testing.assert_array_equal(every, whole)
+
+
+def test_one_member_drawn_alone_attends_to_its_scene_through_the_features_given(windows):
+    # TrajAir1 draws only its latents, row by row: its first row's draws are the same alone or with the rest.
+    predictor = load_predictor("trajair1")
+    crowded = np.flatnonzero(np.bincount(windows.scene) > 1)[0]
+    scene = windows.batch(windows.scene == crowded)
+    own = predictor.own_features(scene)
+    first = np.zeros(len(scene), bool)
+    first[0] = True
+    alone = predictor.predict_members(scene, own, first, 3, np.random.default_rng(5))
+    # (to float rounding: a one-row product rounds otherwise than a many-row one)
+    np.testing.assert_allclose(alone[0], predictor.predict(scene, 3, np.random.default_rng(5))[0], atol=1e-6)
+    # Its neighbours' features matter: with theirs from another past it is drawn otherwise.
+    others = own.copy()
+    others[1:] = predictor.own_features(windows.batch(windows.scene != crowded))[:len(scene) - 1]
+    moved = predictor.predict_members(scene, others, first, 3, np.random.default_rng(5))
+    assert np.abs(moved - alone).max() > 1e-4
+
+
+def test_a_batch_split_across_threads_is_the_batch_in_one_piece(windows):
+    predictor = load_predictor("gmrnet")
+    many = PastBatch(np.repeat(windows.past, 8, axis=0), np.repeat(windows.wind, 8, axis=0),
+                     np.repeat(windows.scene, 8))
+    assert len(many) >= 2 * parallel.MIN_ROWS_PER_THREAD
+    try:
+        parallel.set_threads(1)
+        one = predictor.predict(many, 2, np.random.default_rng(3))
+        parallel.set_threads(2)
+        split = predictor.predict(many, 2, np.random.default_rng(3))
+    finally:
+        parallel.set_threads(0)
+    np.testing.assert_array_equal(split, one)

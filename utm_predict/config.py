@@ -229,12 +229,13 @@ class Link(Settings):
 
 
 class Prediction(Settings):
-    repredict_every: Whole = Field(ge=1, le=4, description="cycles one learned prediction of a scene may serve, "
-                                                           "shifted by the seconds elapsed, before the scene is "
-                                                           "predicted afresh; 1: every scene every cycle")
-    stray_sigmas: Number = Field(gt=0.0, description="a reused scene is predicted afresh when a member is farther "
-                                                     "from its samples' mean than this many Kalman measurement "
-                                                     "noise sigmas (tracking), horizontally or vertically")
+    repredict_every: Whole = Field(ge=1, le=4, description="cycles one learned prediction of an aircraft may "
+                                                           "serve, shifted by the seconds elapsed, before it is "
+                                                           "predicted afresh; 1: every aircraft every cycle")
+    stray_sigmas: Number = Field(gt=0.0, description="an aircraft served a reused prediction is predicted afresh "
+                                                     "when it is farther from its samples' mean than this many "
+                                                     "Kalman measurement noise sigmas (tracking), horizontally or "
+                                                     "vertically")
     threads: Whole = Field(ge=0, description="threads a learned model's prediction of one cycle is split across, "
                                              "each on its own aircraft; 0: every core the process may use")
 
@@ -266,8 +267,8 @@ class Config(Settings):
     web: Web = Field(description="the live traffic page")
     links: dict[Text, Link] = Field(description="by connection string: what a link may carry, how it is signed")
     rate_caps: RateCapsConfig = Field(description="messages a second a link and a sender may bring")
-    prediction: Prediction = Field(description="reuse of a scene's last learned prediction between cycles, "
-                                                "and the threads prediction runs on")
+    prediction: Prediction = Field(description="reuse of an aircraft's last learned prediction between "
+                                                "cycles, and the threads prediction runs on")
     cluster: Cluster = Field(description="more than one machine on NATS JetStream")
 
     @field_validator("connect", mode="before")

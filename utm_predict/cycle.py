@@ -59,17 +59,25 @@ def scenes(now_km: np.ndarray) -> np.ndarray:
     return labels[cell[:, 0], cell[:, 1]].astype(np.int64)
 
 
-def scene_phase(key: AircraftId) -> int:
-    """A scene's place in the re-prediction rota, from its smallest aircraft id: the same in every
-    process and every run (Python's own str hash is salted per process)."""
+def rota_phase(key: AircraftId) -> int:
+    """An aircraft's place in the re-prediction rota, from its id: the same in every process and
+    every run (Python's own str hash is salted per process)."""
     return zlib.crc32(str(key).encode())
 
 
 def is_due(now: float | np.ndarray, cycle_s: float, phase: np.ndarray, every: int) -> np.ndarray:
-    """(K,) bool: the scenes of these phases whose turn it is to be predicted afresh at `now` (the
+    """(K,) bool: the aircraft of these phases whose turn it is to be predicted afresh at `now` (the
     cycle number, `now` in cycles rounded half to even as Python's round, plus the phase, is a
     multiple of `every`)."""
     return (np.rint(np.asarray(now) / cycle_s).astype(np.int64) + phase) % every == 0
+
+
+def within_rota(elapsed_s: np.ndarray, cycle_s: float, every: int) -> np.ndarray:
+    """(R,) bool: predictions made `elapsed_s` ago that may still be served: a whole number of
+    seconds ago (so `shifted` applies), at least one, and no more cycles ago than the rota allows."""
+    whole = np.rint(elapsed_s)
+    return ((np.abs(elapsed_s - whole) < 1e-6) & (whole >= 1) & (whole < FUTURE_STEPS)
+            & (elapsed_s <= (every - 1) * cycle_s + 1e-6))
 
 
 def shifted(samples: np.ndarray, elapsed_s: np.ndarray) -> np.ndarray:
@@ -92,103 +100,101 @@ def strays(samples: np.ndarray, elapsed_s: np.ndarray, now_km: np.ndarray,
     return (np.hypot(off[:, 0], off[:, 1]) > limit_km[0]) | (np.abs(off[:, 2]) > limit_km[1])
 
 
-class ScenePredictions:
-    """The last prediction of each scene a learned model predicts, served again while it holds.
+class PredictionReuse:
+    """The last prediction of each aircraft a learned model predicts, served again while it holds.
 
-    The model's unit of independence is the scene (its attention runs within one), so reuse is
-    decided per scene: a scene is predicted afresh when its turn in the rota comes (`is_due`), when
-    its members, a member's class or predictor changed since its last prediction, when a member
-    strays from the reused samples (`strays`), or when that prediction is older than the rota
-    allows; otherwise its members' samples are the last ones, `shifted`. The rota follows from the
-    traffic alone (the smallest id among the scene's members the model predicts), so instances
-    sharing the traffic predict a scene at the same cycles."""
+    Decided per aircraft: it is predicted afresh when its turn in the rota comes (`is_due`, from
+    its id alone, so instances sharing the traffic predict it at the same cycles), when it strays
+    from its reused samples (`strays`), when its class or the sample count changed, or when its
+    last prediction is older than the rota allows (`within_rota`); otherwise it is served its
+    last samples, `shifted` by the seconds elapsed. Where the model's aircraft attend to their
+    scene (`SceneModel`), an aircraft predicted afresh attends to every member of its scene now:
+    to those whose prediction still stands through the features that prediction was made with,
+    kept with it, so that only the fresh aircraft pass through the network."""
 
     def __init__(self, every: int, cycle_s: float, stray_limit_km: tuple[float, float]) -> None:
         self.every, self.cycle_s, self.stray_limit_km = every, cycle_s, stray_limit_km
         self.clear()
-        self.scenes_predicted = 0  # scene-predictions by the model, fresh
-        self.scenes_reused = 0
+        self.aircraft_predicted = 0  # aircraft-cycles predicted afresh by the model
         self.aircraft_reused = 0  # aircraft-cycles served from a reused prediction
 
     def clear(self) -> None:
         """Forget every prediction held (the recording ended)."""
         self._row: dict[AircraftId, int] = {}
         self._samples = np.zeros((0, 0, FUTURE_STEPS, 3))
-        self._scene = np.zeros(0, dtype=np.int64)  # a number per prediction made
-        self._scene_size = np.zeros(0, dtype=np.int64)
+        self._features = np.zeros((0, 0), dtype=np.float32)
         self._made_at = np.zeros(0)
         self._class = np.zeros(0, dtype=object)
-        self._next_scene = 0
+        self._phase = np.zeros(0, dtype=np.int64)
 
     def predict(self, predictor: GuardedPredictor, snapshot: TrackSnapshot, batch: PastBatch, n_samples: int,
                 rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
-        """As `predictor.predict`, with the scenes whose last prediction holds served from it."""
+        """As `predictor.predict`, with the aircraft whose last prediction holds served from it."""
         now, ids = snapshot.time, snapshot.ids
         classes = np.array([c.value for c in snapshot.classes], dtype=object)
-        learned = np.flatnonzero(predictor.by_model(batch, snapshot.complete, snapshot.classes))
-        labels, first, scene_of = np.unique(batch.scene[learned], return_index=True, return_inverse=True)
-        n_scenes = len(labels)
-
+        by_model = predictor.by_model(batch, snapshot.complete, snapshot.classes)
+        learned = np.flatnonzero(by_model)
         stored = np.array([self._row.get(ids[r], -1) for r in learned], dtype=np.int64)
         known = stored >= 0
         held = stored[known]
+        phase = np.empty(len(learned), dtype=np.int64)
+        phase[known] = self._phase[held]
+        phase[~known] = [rota_phase(ids[r]) for r in learned[~known]]
         elapsed = np.zeros(len(learned), dtype=np.int64)
-        elapsed_s = now - self._made_at[held]
-        elapsed[known] = np.rint(elapsed_s)
         fits = np.zeros(len(learned), dtype=bool)
-        fits[known] = ((np.abs(elapsed_s - elapsed[known]) < 1e-6) & (elapsed[known] >= 1)
-                       & (elapsed[known] < FUTURE_STEPS) & (elapsed_s <= (self.every - 1) * self.cycle_s + 1e-6)
-                       & (self._class[held] == classes[learned[known]]) & (self._samples.shape[1] == n_samples))
+        if len(held):
+            elapsed_s = now - self._made_at[held]
+            elapsed[known] = np.rint(elapsed_s)
+            fits[known] = (within_rota(elapsed_s, self.cycle_s, self.every)
+                           & (self._class[held] == classes[learned[known]]) & (self._samples.shape[1] == n_samples))
+        fits &= ~is_due(now, self.cycle_s, phase, self.every)
         fitting = np.flatnonzero(fits)
         if len(fitting):
             fits[fitting] = ~strays(self._samples[stored[fitting]], elapsed[fitting],
                                     batch.positions[learned[fitting], -1], self.stray_limit_km)
-        # A scene holds when every member fits, all from one earlier scene prediction of as many members.
-        last_scene = np.where(fits, self._scene[np.maximum(stored, 0)] if len(self._scene) else -1, -1)
-        lowest, highest = np.full(n_scenes, np.iinfo(np.int64).max), np.full(n_scenes, -1)
-        np.minimum.at(lowest, scene_of, last_scene)
-        np.maximum.at(highest, scene_of, last_scene)
-        size = np.bincount(scene_of, minlength=n_scenes)
-        then = self._scene_size[np.maximum(stored[first], 0)] if len(self._scene) else np.zeros(n_scenes, np.int64)
-        phase = np.array([scene_phase(ids[learned[f]]) for f in first], dtype=np.int64)
-        holds = (lowest == highest) & (lowest >= 0) & (then == size) & ~is_due(now, self.cycle_s, phase, self.every)
 
-        kept = holds[scene_of]
-        reused = learned[kept]
-        fresh = np.ones(len(ids), dtype=bool)
-        fresh[reused] = False
         samples = np.empty((len(ids), n_samples, FUTURE_STEPS, 3))
         used = [predictor.name] * len(ids)
-        if fresh.any():
-            rows = np.flatnonzero(fresh)
-            part = PastBatch(batch.positions[rows], batch.wind[rows], batch.scene[rows])
-            samples[rows], fresh_used = predictor.predict(part, snapshot.complete[rows],
-                                                          [snapshot.classes[r] for r in rows], n_samples, rng)
-            for r, name in zip(rows, fresh_used):
+        others = np.flatnonzero(~by_model)
+        if len(others):  # outside the model's domain: its fallback, every cycle
+            samples[others], fallback_used = predictor.predict(batch.take(others), snapshot.complete[others],
+                                                               [snapshot.classes[r] for r in others], n_samples, rng)
+            for r, name in zip(others, fallback_used):
                 used[r] = name
+        reused, fresh = learned[fits], learned[~fits]
         if len(reused):
-            samples[reused] = shifted(self._samples[stored[kept]], elapsed[kept])
-        self.scenes_predicted += int(n_scenes - holds.sum())
-        self.scenes_reused += int(holds.sum())
+            samples[reused] = shifted(self._samples[stored[fits]], elapsed[fits])
+        features = self._features[stored] if fits.all() else np.zeros((len(learned), 0), dtype=np.float32)
+        if len(fresh) and predictor.scene_model:
+            new = predictor.own_features(batch.take(fresh))
+            features = np.empty((len(learned), new.shape[1]), dtype=np.float32)
+            features[~fits] = new
+            if len(reused):
+                features[fits] = self._features[stored[fits]]
+            # Every member of a scene with a fresh aircraft is attended to; only the fresh are drawn.
+            attended = np.isin(batch.scene[learned], batch.scene[fresh])
+            samples[fresh] = predictor.predict_members(batch.take(learned[attended]), features[attended],
+                                                       ~fits[attended], n_samples, rng)
+        elif len(fresh):
+            samples[fresh] = predictor.predict(batch.take(fresh), snapshot.complete[fresh],
+                                               [snapshot.classes[r] for r in fresh], n_samples, rng)[0]
+        self.aircraft_predicted += len(fresh)
         self.aircraft_reused += len(reused)
-        self._remember(now, ids, learned, scene_of, size, kept, stored, samples, classes)
+        self._remember(now, ids, learned, fits, stored, samples, classes, features, phase)
         return samples, used
 
-    def _remember(self, now: float, ids: list[AircraftId], learned: np.ndarray, scene_of: np.ndarray,
-                  size: np.ndarray, kept: np.ndarray, stored: np.ndarray, samples: np.ndarray,
-                  classes: np.ndarray) -> None:
+    def _remember(self, now: float, ids: list[AircraftId], learned: np.ndarray, fits: np.ndarray,
+                  stored: np.ndarray, samples: np.ndarray, classes: np.ndarray, features: np.ndarray,
+                  phase: np.ndarray) -> None:
         """Keep this cycle's learned predictions: the fresh ones as made now, the reused as they were."""
         new_samples = samples[learned]
-        if kept.any():
-            new_samples[kept] = self._samples[stored[kept]]
-        scene = self._next_scene + scene_of
-        scene[kept] = self._scene[stored[kept]]
+        if fits.any():
+            new_samples[fits] = self._samples[stored[fits]]
         made_at = np.full(len(learned), now)
-        made_at[kept] = self._made_at[stored[kept]]
-        self._next_scene += len(size)
+        made_at[fits] = self._made_at[stored[fits]]
         self._row = {ids[r]: i for i, r in enumerate(learned)}
-        self._samples, self._scene, self._scene_size = new_samples, scene, size[scene_of]
-        self._made_at, self._class = made_at, classes[learned]
+        self._samples, self._features, self._made_at = new_samples, features, made_at
+        self._class, self._phase = classes[learned], phase
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -284,7 +290,7 @@ class Cycle:
         self.n_samples = cfg.samples if self.predictor.model.stochastic else 1
         self.predictions: Counter[str] = Counter()  # aircraft-cycles predicted, by predictor
         reuse = cfg.prediction.repredict_every
-        self.scene_predictions = (ScenePredictions(
+        self.reuse = (PredictionReuse(
             reuse, cfg.cycle_s, (cfg.prediction.stray_sigmas * cfg.tracking.measurement_noise_horizontal_m / 1000.0,
                                  cfg.prediction.stray_sigmas * cfg.tracking.measurement_noise_vertical_m / 1000.0))
             if reuse > 1 and not isinstance(self.predictor.model, ConstantVelocityPredictor) else None)
@@ -310,12 +316,11 @@ class Cycle:
         past_km = self.frame_map.to_model(snapshot.positions)
         wind = np.broadcast_to(self.frame_map.velocity_to_model(wind_enu_ms), (len(snapshot.ids), past_km.shape[1], 2))
         batch = PastBatch(past_km, np.ascontiguousarray(wind), scenes(past_km[:, -1]))
-        if self.scene_predictions is None:
+        if self.reuse is None:
             samples_km, used = self.predictor.predict(batch, snapshot.complete, snapshot.classes, self.n_samples,
                                                       self.rng)
         else:
-            samples_km, used = self.scene_predictions.predict(self.predictor, snapshot, batch, self.n_samples,
-                                                              self.rng)
+            samples_km, used = self.reuse.predict(self.predictor, snapshot, batch, self.n_samples, self.rng)
         self.predictions.update(used)
         return CyclePrediction(
             ids=snapshot.ids, positions_m=snapshot.positions[:, -1], past_m=snapshot.positions,
@@ -340,8 +345,8 @@ class Cycle:
 
     def clear_all(self, now: float | None) -> None:
         """The recording ended (message time went back): its alerts and its predictions clear."""
-        if self.scene_predictions is not None:
-            self.scene_predictions.clear()
+        if self.reuse is not None:
+            self.reuse.clear()
         for pipeline in self.pipelines:
             pipeline.count(pipeline.alerts.clear_all(now))
 

@@ -269,14 +269,15 @@ web:
   port: null              # null: no page
   bind: "127.0.0.1"       # address to listen on; 0.0.0.0 exposes it to the network
 
-# Reuse of a scene's last prediction by a learned model (aircraft within 12 km share a scene
-# and are predicted together). A scene is predicted afresh once every `repredict_every`
-# cycles (the cycle is chosen from the scene's smallest aircraft id, so every instance
-# decides alike), and at once when its members, a member's class or predictor change, or a
-# member strays from the reused samples' mean by more than `stray_sigmas` times the Kalman
-# measurement noise (tracking). In between its samples are the last ones shifted by the
-# seconds elapsed. Constant-velocity aircraft are predicted every cycle. 1: no reuse.
-# benchmarks/results/reprediction.md says how the values were chosen on validation data.
+# Reuse of an aircraft's last prediction by a learned model. An aircraft is predicted afresh
+# once every `repredict_every` cycles (the cycle is chosen from its id, so every instance
+# decides alike), and at once when its class changes or it strays from its reused samples'
+# mean by more than `stray_sigmas` times the Kalman measurement noise (tracking). In between
+# its samples are the last ones shifted by the seconds elapsed. An aircraft predicted afresh
+# still attends to every aircraft of its scene (those within 12 km), to the others through the
+# features their standing predictions were made with. Constant-velocity aircraft are predicted
+# every cycle. 1: no reuse. benchmarks/results/reprediction.md says how the values were chosen
+# on validation data.
 prediction:
   repredict_every: 4
   stray_sigmas: 3.0

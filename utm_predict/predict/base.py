@@ -42,6 +42,10 @@ class PastBatch:
     def __len__(self) -> int:
         return self.positions.shape[0]
 
+    def take(self, rows: np.ndarray) -> "PastBatch":
+        """The batch of these rows (indices or a mask)."""
+        return PastBatch(self.positions[rows], self.wind[rows], self.scene[rows])
+
     @classmethod
     def single_scene(cls, positions: np.ndarray, wind: np.ndarray | None = None) -> "PastBatch":
         """All aircraft in one scene; calm wind unless given."""
@@ -91,6 +95,27 @@ class Predictor(Protocol):
     stochastic: bool  # False: every sample is the same, callers may ask for one
 
     def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray: ...
+
+
+@runtime_checkable
+class SceneModel(Protocol):
+    """A predictor whose aircraft attend to their scene's other members (GMR-net, TrajAirNet).
+
+    Each aircraft's part of the model that sees nothing of its scene, `own_features`, can be
+    kept and served for it later, so that a scene member predicted afresh attends to members
+    whose last prediction still stands without recomputing theirs. `predict(batch)` is
+    `predict_members(batch, own_features(batch), all rows)`.
+    """
+
+    def own_features(self, batch: PastBatch) -> np.ndarray:
+        """(A, F) float32: each aircraft's features from its own past and wind."""
+        ...
+
+    def predict_members(self, batch: PastBatch, own: np.ndarray, wanted: np.ndarray, n_samples: int,
+                        rng: np.random.Generator) -> np.ndarray:
+        """(W, n_samples, 120, 3) km for the W rows `wanted` (A,) marks, each attending to its scene's
+        members in `batch` through their features `own` (A, F), made now or earlier."""
+        ...
 
 
 def straight_between(points: np.ndarray, present: np.ndarray) -> np.ndarray:

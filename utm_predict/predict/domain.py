@@ -19,7 +19,7 @@ import numpy as np
 
 from utm_predict import geo
 from utm_predict.core import AircraftClass
-from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor
+from utm_predict.predict.base import FUTURE_STEPS, PastBatch, Predictor, SceneModel
 from utm_predict.predict.cv import ConstantVelocityPredictor
 from utm_predict.units import FOOT
 
@@ -115,19 +115,28 @@ class GuardedPredictor:
         trusted = self.by_model(batch, complete, classes)
         samples = np.empty((a, n_samples, FUTURE_STEPS, 3))
         if trusted.any():
-            samples[trusted] = self.model.predict(_rows(batch, trusted), n_samples, rng)
+            samples[trusted] = self.model.predict(batch.take(trusted), n_samples, rng)
         if not trusted.all():
             # Deterministic: one straight line serves every sample.
-            samples[~trusted] = self.fallback.predict(_rows(batch, ~trusted), 1, rng)
+            samples[~trusted] = self.fallback.predict(batch.take(~trusted), 1, rng)
         return samples, [self.model.name if t else self.fallback.name for t in trusted]
 
+    @property
+    def scene_model(self) -> bool:
+        """Whether the model's aircraft attend to their scene (`base.SceneModel`)."""
+        return isinstance(self.model, SceneModel)
+
+    def own_features(self, batch: PastBatch) -> np.ndarray:
+        """The model's `SceneModel.own_features` of aircraft inside its domain (`by_model`)."""
+        return self.model.own_features(batch)
+
+    def predict_members(self, batch: PastBatch, own: np.ndarray, wanted: np.ndarray, n_samples: int,
+                        rng: np.random.Generator) -> np.ndarray:
+        """The model's `SceneModel.predict_members` over aircraft inside its domain (`by_model`)."""
+        return self.model.predict_members(batch, own, wanted, n_samples, rng)
 
     def by_model(self, batch: PastBatch, complete: np.ndarray, classes: Sequence[AircraftClass]) -> np.ndarray:
         """(A,) bool: the aircraft `predict` gives to the model, the others to the fallback."""
         if self.domain is None:
             return np.ones(len(batch), dtype=bool)
         return np.asarray(complete, bool) & self.domain.contains(batch.positions, classes)
-
-
-def _rows(batch: PastBatch, mask: np.ndarray) -> PastBatch:
-    return PastBatch(batch.positions[mask], batch.wind[mask], batch.scene[mask])

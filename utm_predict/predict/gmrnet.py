@@ -160,7 +160,33 @@ def _pairs(v: torch.Tensor) -> torch.Tensor:
     return torch.cat([v[..., i:i + 1] * v[..., i:] for i in range(v.shape[-1])], dim=-1)
 
 
-class TrajAirNetPredictor:
+class _GuideNetPredictor:
+    """What the predictors on a guide network share: the `SceneModel` split between each
+    aircraft's own features and the scene's attention over them."""
+
+    net: GuideNet
+
+    def own_features(self, batch: PastBatch) -> np.ndarray:
+        with torch.inference_mode():
+            return self.net.own(_tensor(batch.positions), _tensor(batch.wind)).numpy()
+
+    def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
+        with torch.inference_mode():
+            own = self.net.own(_tensor(batch.positions), _tensor(batch.wind))
+            return self._draw(batch, own, np.arange(len(batch)), n_samples, rng)
+
+    def predict_members(self, batch: PastBatch, own: np.ndarray, wanted: np.ndarray, n_samples: int,
+                        rng: np.random.Generator) -> np.ndarray:
+        with torch.inference_mode():
+            return self._draw(batch, _tensor(own), np.flatnonzero(wanted), n_samples, rng)
+
+    def _draw(self, batch: PastBatch, own: torch.Tensor, rows: np.ndarray, n_samples: int,
+              rng: np.random.Generator) -> np.ndarray:
+        """Samples (R, n_samples, 120, 3) km of the batch's `rows`, whose scenes attend over `own`."""
+        raise NotImplementedError
+
+
+class TrajAirNetPredictor(_GuideNetPredictor):
     """The guide network alone: TrajAir10 (12 points at 10 s) or TrajAir1 (120 at 1 s)."""
 
     stochastic = True
@@ -171,17 +197,18 @@ class TrajAirNetPredictor:
         self.card = card
         self.output_steps = net.config.output_steps
 
-    def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
-        with torch.inference_mode():
-            z = _draw_latent(rng, (len(batch), n_samples, self.net.config.latent_dim))
-            points = self.net.sample(_tensor(batch.positions), _tensor(batch.wind),
-                                     torch.as_tensor(batch.scene), n_samples, z=z).double().numpy()
+    def _draw(self, batch: PastBatch, own: torch.Tensor, rows: np.ndarray, n_samples: int,
+              rng: np.random.Generator) -> np.ndarray:
+        context = self.net.attend(own, torch.as_tensor(batch.scene))[rows]
+        positions = batch.positions[rows]
+        z = _draw_latent(rng, (len(rows), n_samples, self.net.config.latent_dim))
+        points = self.net.decode(context, _tensor(positions), z).double().numpy()
         if self.output_steps == FUTURE_STEPS:
             return points
-        return straight_between(points, batch.positions[:, -1])
+        return straight_between(points, positions[:, -1])
 
 
-class GMRNetPredictor:
+class GMRNetPredictor(_GuideNetPredictor):
     name = "gmrnet"
     stochastic = True
     output_steps = FUTURE_STEPS
@@ -205,18 +232,18 @@ class GMRNetPredictor:
             self.basis_components = _tensor(basis.components)
             self.basis_mean = _tensor(basis.mean)
 
-    def predict(self, batch: PastBatch, n_samples: int, rng: np.random.Generator) -> np.ndarray:
-        a = len(batch)
-        with torch.inference_mode():
-            z = _draw_latent(rng, (a, n_samples, self.net.config.latent_dim))
-            uniform = torch.from_numpy(rng.random((a, n_samples), dtype=np.float32))
-            noise = _draw_latent(rng, (a, n_samples, self.y_dim))
-            past = _tensor(batch.positions)
-            context = self.net.context(past, _tensor(batch.wind), torch.as_tensor(batch.scene))
-            # Past the scene's attention each aircraft is on its own: its rows can run in parallel.
-            y = by_rows(self._sample_rows, context, past, z, uniform, noise)
-            offsets = y.double().numpy().reshape(a, n_samples, FUTURE_STEPS, 3)
-        return offsets + batch.positions[:, None, -1:, :]
+    def _draw(self, batch: PastBatch, own: torch.Tensor, rows: np.ndarray, n_samples: int,
+              rng: np.random.Generator) -> np.ndarray:
+        a = len(rows)
+        z = _draw_latent(rng, (a, n_samples, self.net.config.latent_dim))
+        uniform = torch.from_numpy(rng.random((a, n_samples), dtype=np.float32))
+        noise = _draw_latent(rng, (a, n_samples, self.y_dim))
+        context = self.net.attend(own, torch.as_tensor(batch.scene))[rows]
+        positions = batch.positions[rows]
+        # Past the scene's attention each aircraft is on its own: its rows can run in parallel.
+        y = by_rows(self._sample_rows, context, _tensor(positions), z, uniform, noise)
+        offsets = y.double().numpy().reshape(a, n_samples, FUTURE_STEPS, 3)
+        return offsets + positions[:, None, -1:, :]
 
     def _sample_rows(self, context: torch.Tensor, past: torch.Tensor, z: torch.Tensor, uniform: torch.Tensor,
                      noise: torch.Tensor) -> torch.Tensor:

@@ -199,15 +199,23 @@ class GuideNet(nn.Module):
         """The points this network predicts, from a (N, 120, 3) 1 Hz future."""
         return future[:, self.config.step_s - 1::self.config.step_s]
 
-    def context(self, past: torch.Tensor, wind: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
-        """(N, 11, 3) km, (N, 11, 2) m/s, (N,) → (N, context) own and attended features."""
+    def own(self, past: torch.Tensor, wind: torch.Tensor) -> torch.Tensor:
+        """(N, 11, 3) km, (N, 11, 2) m/s → (N, own) each aircraft's features from its own past and
+        wind (the TCN and the wind CNN): what `attend` takes, with nothing of the scene in it."""
         relative = (past - past[:, -1:]) / self.relative_scale
         absolute = (past - self.absolute_centre) / self.absolute_scale
         x = torch.cat([relative, absolute], dim=-1).clamp(-INPUT_CLAMP, INPUT_CLAMP)
         track = by_rows(self.track_features, x)
         weather = self.wind_cnn((wind / WIND_SCALE_MS).transpose(1, 2))
-        own = torch.cat([track, weather], dim=1)
+        return torch.cat([track, weather], dim=1)
+
+    def attend(self, own: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
+        """(N, own) features, (N,) scene ids → (N, context): each aircraft's own and attended features."""
         return torch.cat([own, self.attention(own, scene)], dim=1)
+
+    def context(self, past: torch.Tensor, wind: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
+        """(N, 11, 3) km, (N, 11, 2) m/s, (N,) → (N, context) own and attended features."""
+        return self.attend(self.own(past, wind), scene)
 
     def track_features(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 11, 6) scaled past → (N, C·11) TCN features, flattened channel-major as trained."""

@@ -68,9 +68,9 @@ def _load_network(name: str) -> Callable[[str | Path | None], Predictor]:
         from utm_predict.predict import checkpoint as ckpt
         from utm_predict.predict.gmrnet import load_gmrnet, load_trajair
 
-        # Prediction batches are small: one intra-op thread is as fast alone and far faster when
-        # the cores are busy (100 aircraft x 5 samples on this 2-core machine under load:
-        # 28 ms with one thread, 890 ms with two spinning against other work).
+        # One intra-op thread: torch's own pool spins waiting for busy cores (100 aircraft x 5
+        # samples on a 2-core machine under load: 28 ms with one thread, 890 ms with two). A large
+        # batch uses more cores by splitting its aircraft across threads (`predict.parallel`).
         torch.set_num_threads(1)
 
         stored = ckpt.load(_checkpoint_path("gmrnet", checkpoint, NETWORK_FILE), kind="gmrnet")
