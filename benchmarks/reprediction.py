@@ -105,29 +105,28 @@ def main() -> int:
     n_windows = 0
     for subset in trajair.SUBSETS:
         rows = trajair.read_rows(args.data, subset, "validation")
-        # One file group at a time keeps frames comparable; groups are batched for the network.
+        # Windows are cut per file group (frames are comparable within one); the groups are then
+        # stepped through side by side, one second of each at a time.
         by_group = [trajair.windows_from_rows(rows[rows[:, 0] == g], stride=1) for g in np.unique(rows[:, 0])]
         by_group = [(g, w) for g, w in enumerate(by_group) if len(w)]
-        n_windows += sum(len(w) for _, w in by_group)
-        sizes = np.cumsum([len(w) for _, w in by_group])
-        for chunk in np.split(np.arange(len(by_group)), np.flatnonzero(np.diff(sizes // 4096)) + 1):
-            group = trajair.concatenate([by_group[i][1] for i in chunk])
-            labels = np.concatenate([np.full(len(by_group[i][1]), by_group[i][0]) for i in chunk])
-            own = predictor.own_features(group.batch())
-            phase = np.array([rota_phase(AircraftId.adsb(int(a))) for a in group.aircraft], dtype=np.int64)
-            for (k, x), seed in itertools.product(cases, SEEDS):
-                rng = np.random.default_rng([seed, len(ade[(k, x), seed])])
-                if k == 1:
-                    served, predicted, reused = predictor.predict(group.batch(), SAMPLES, rng), len(group), 0
-                else:
-                    limit = (x * sigma_km[0], x * sigma_km[1])
-                    served, predicted, reused = serve(group, labels, own, predictor, k, limit, phase, rng)
-                a, f, _ = best_of_n(displacement_errors(served, group.future))
-                ade[(k, x), seed].append(a)
-                fde[(k, x), seed].append(f)
-                if seed == SEEDS[0]:
-                    counts[k, x][0] += predicted
-                    counts[k, x][1] += reused
+        group = trajair.concatenate([w for _, w in by_group])
+        labels = np.concatenate([np.full(len(w), g) for g, w in by_group])
+        n_windows += len(group)
+        own = predictor.own_features(group.batch())
+        phase = np.array([rota_phase(AircraftId.adsb(int(a))) for a in group.aircraft], dtype=np.int64)
+        for (k, x), seed in itertools.product(cases, SEEDS):
+            rng = np.random.default_rng([seed, len(ade[(k, x), seed])])
+            if k == 1:
+                served, predicted, reused = predictor.predict(group.batch(), SAMPLES, rng), len(group), 0
+            else:
+                limit = (x * sigma_km[0], x * sigma_km[1])
+                served, predicted, reused = serve(group, labels, own, predictor, k, limit, phase, rng)
+            a, f, _ = best_of_n(displacement_errors(served, group.future))
+            ade[(k, x), seed].append(a)
+            fde[(k, x), seed].append(f)
+            if seed == SEEDS[0]:
+                counts[k, x][0] += predicted
+                counts[k, x][1] += reused
         print(f"{subset}: {n_windows} windows so far, {time.perf_counter() - started:.0f} s", flush=True)
 
     def mean_over_seeds(figures: dict, case) -> tuple[float, np.ndarray]:

@@ -83,12 +83,18 @@ def within_rota(elapsed_s: np.ndarray, cycle_s: float, every: int) -> np.ndarray
 def shifted(samples: np.ndarray, elapsed_s: np.ndarray) -> np.ndarray:
     """(R, S, 120, 3) futures predicted `elapsed_s` (R,) whole seconds ago → the same futures from
     now: each sample moved on by its own seconds, its last seconds extended by its final velocity."""
-    t = np.arange(FUTURE_STEPS)[None, :] + elapsed_s[:, None]  # (R, 120): index into the old future
+    out = np.empty_like(samples)
     last = FUTURE_STEPS - 1
-    index = np.minimum(t, last)[:, None, :, None]
-    beyond = np.maximum(t - last, 0)[:, None, :, None]
-    final_velocity = (samples[:, :, last] - samples[:, :, last - 1])[:, :, None]
-    return np.take_along_axis(samples, index, axis=2) + beyond * final_velocity
+    # Elapsed takes a few values (up to the rota's length): one block copy each.
+    for elapsed in np.unique(elapsed_s):
+        rows = np.flatnonzero(elapsed_s == elapsed)
+        kept = FUTURE_STEPS - min(int(elapsed), FUTURE_STEPS)
+        these = samples[rows]
+        out[rows, :, :kept] = these[:, :, FUTURE_STEPS - kept:]
+        final_velocity = these[:, :, last] - these[:, :, last - 1]
+        beyond = (np.arange(kept, FUTURE_STEPS) + elapsed - last)[None, None, :, None]
+        out[rows, :, kept:] = these[:, :, last, None] + beyond * final_velocity[:, :, None]
+    return out
 
 
 def strays(samples: np.ndarray, elapsed_s: np.ndarray, now_km: np.ndarray,

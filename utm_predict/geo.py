@@ -194,12 +194,25 @@ class FrameMap:
 
     def to_enu(self, model_km: np.ndarray) -> np.ndarray:
         model_km = np.asarray(model_km, dtype=float)
-        # Written in place: every sample of every aircraft passes here each cycle.
-        enu = np.empty_like(model_km)
-        np.matmul(model_km[..., :2] - self.offset_km, self._inverse.T, out=enu[..., :2])
-        np.multiply(model_km[..., 2], 1000.0, out=enu[..., 2])
-        enu[..., 2] -= self.elevation_m
-        return enu
+        # Every sample of every aircraft passes here each cycle: one matrix product over the whole
+        # (x, y, z) rows, then the offset added along rows of whole points (a broadcast over rows of
+        # three runs several times slower).
+        enu = model_km.reshape(-1, 3) @ self._to_enu_matrix
+        points = model_km.shape[-2] if model_km.ndim > 1 else 1
+        enu.reshape(-1, 3 * points)[:] += np.tile(self._to_enu_offset, points)
+        return enu.reshape(model_km.shape)
+
+    @cached_property
+    def _to_enu_matrix(self) -> np.ndarray:
+        """(3, 3): model km rows times it are ENU metres, up to `_to_enu_offset`."""
+        matrix = np.zeros((3, 3))
+        matrix[:2, :2] = self._inverse.T
+        matrix[2, 2] = 1000.0
+        return matrix
+
+    @cached_property
+    def _to_enu_offset(self) -> np.ndarray:
+        return np.array([*(-self.offset_km @ self._inverse.T), -self.elevation_m])
 
     @cached_property
     def _inverse(self) -> np.ndarray:
