@@ -3,18 +3,21 @@
 The batch is the daemon's at N aircraft on the spread layout (benchmarks/scale.py): real
 TrajAir validation windows (the held-out part of the train splits, all four subsets), dealt
 into scenes of `--per-scene` aircraft, 5 samples each, one intra-op thread as the daemon
-runs. Every backend predicts that same batch with the same seed; the TCN (about 60 % of the
-call) is the part each backend replaces, the rest of GMR-net stays eager.
+runs. Every backend predicts that same batch with the same seed; the TCN is the part each
+backend replaces, the rest of GMR-net stays as shipped. `time-major` is the shipped TCN,
+`padded-conv1d` the same weights as left-padded `nn.Conv1d`s (how it ran before), and the
+compilers and quantizers are given the padded form, which is what they take;
+`time-major-threads` is the shipped TCN with the batch split across every usable core.
 
 Prints, per backend: the one-time cost (building, compiling or exporting, plus the first
 call), per-call median and p90 after a warm-up, the share of its samples more than 1 m from
-eager's and the largest difference, and for approximate (int8) backends the best-of-5 ADE on
-`--validation-windows` validation windows against eager's on the same windows and seed. The
-ONNX Runtime row needs `pip install onnx onnxruntime` (not dependencies of the project); a
-backend that cannot run is reported as failed.
+the shipped code's and the largest difference, and for the padded and approximate (int8)
+backends the best-of-5 ADE on `--validation-windows` validation windows against the shipped
+code's on the same windows and seed. The ONNX Runtime row needs `pip install onnx onnxruntime`
+(not dependencies of the project); a backend that cannot run is reported as failed.
 
     python benchmarks/predict_backends.py [--data ../shared/data/trajair] [--aircraft 1000] [--repeats 10]
-        [--backend eager --backend compile ...]
+        [--backend time-major --backend padded-conv1d --backend compile ...]
 """
 
 from __future__ import annotations

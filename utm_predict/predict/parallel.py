@@ -18,6 +18,7 @@ MIN_ROWS_PER_THREAD = 32
 
 _threads = 0
 _pool: ThreadPoolExecutor | None = None
+_pool_size = 0
 
 
 def usable_cores() -> int:
@@ -26,13 +27,11 @@ def usable_cores() -> int:
 
 
 def set_threads(threads: int) -> None:
-    """Use at most `threads` threads for one batch; 0: every usable core."""
-    global _threads, _pool
+    """Use at most `threads` threads for one batch; 0: every usable core. The pool's threads stay
+    (a smaller count leaves some idle), so changing the count back and forth costs nothing."""
+    global _threads
     if threads < 0:
         raise ValueError(f"threads must be 0 (every usable core) or more, got {threads}")
-    if threads != _threads and _pool is not None:
-        _pool.shutdown(wait=True)
-        _pool = None
     _threads = threads
 
 
@@ -46,13 +45,15 @@ def by_rows(rows_of: Callable[..., Any], *tensors: Any) -> Any:
     runs in one piece: grad and inference modes are per thread."""
     import torch
 
-    global _pool
+    global _pool, _pool_size
     n = len(tensors[0])
     parts = min(threads(), n // MIN_ROWS_PER_THREAD)
     if parts < 2 or torch.is_grad_enabled():
         return rows_of(*tensors)
-    if _pool is None:
-        _pool = ThreadPoolExecutor(max_workers=threads() - 1, thread_name_prefix="predict")
+    if _pool_size < parts - 1:
+        if _pool is not None:
+            _pool.shutdown(wait=False)
+        _pool, _pool_size = ThreadPoolExecutor(max_workers=parts - 1, thread_name_prefix="predict"), parts - 1
     bounds = [round(n * k / parts) for k in range(parts + 1)]
 
     def run(start: int, stop: int) -> Any:
