@@ -251,9 +251,10 @@ def cycle_times(cfg: config.Config, tracks_km: np.ndarray, per_airfield: int,
               f"reused (every {reuse.every} cycles at most)", flush=True)
     network = getattr(daemon.cycle.predictor.guarded.model, "net", None)
     if network is not None:
-        per_cycle = sum(used_by == daemon.cycle.predictor.name for used_by in prediction.predictor_of.values())
-        tcn = tcn_limit(network, per_cycle)
-        print(f"  prediction: {per_cycle} aircraft through the network in the last cycle; its TCN "
+        # Every aircraft the model predicts, in one batch: the cycle's worst case, when none is reused.
+        learned = sum(used_by == daemon.cycle.predictor.name for used_by in prediction.predictor_of.values())
+        tcn = tcn_limit(network, learned)
+        print(f"  prediction: the TCN on all {learned} aircraft the model predicted in the last cycle; "
               f"{tcn['macs'] / 1e9:.2f} G multiply-adds ({tcn['padded_macs'] / 1e9:.2f} G with the padding's "
               f"zeros), on one thread {tcn['tcn_s'] * 1000:.1f} ms ({tcn['macs'] / tcn['tcn_s'] / 1e9:.1f} G/s); "
               f"bare matrix products of the same shapes {tcn['gemm_s'] * 1000:.1f} ms; TCN / matrix products "
